@@ -1,0 +1,34 @@
+# skillbus: the two commands of the README.
+#   make demo   learn the paper's via-point task (Sect. 5.1) on this machine
+#   make test   run the test suite
+# Both create .venv and install everything on first use.
+
+PYTHON ?= $(shell command -v python3.11 || command -v python3)
+VENV   := .venv
+BIN    := $(VENV)/bin
+STAMP  := $(VENV)/.installed
+
+.PHONY: demo test install bench clean
+
+$(STAMP): pyproject.toml
+	@$(PYTHON) -c 'import sys; assert sys.version_info >= (3, 11), "skillbus needs Python >= 3.11, found " + sys.version.split()[0]'
+	$(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install --quiet --upgrade pip
+	$(BIN)/python -m pip install --quiet -e '.[test,bench]'
+	@touch $(STAMP)
+
+install: $(STAMP)
+
+demo: $(STAMP)
+	$(BIN)/skillbus check tasks/paper_5_1.toml
+	$(BIN)/skillbus learn tasks/paper_5_1.toml --algorithm bayes-pi2 --seed 0
+
+test: $(STAMP)
+	$(BIN)/python -m pytest -q
+
+bench: $(STAMP)
+	$(BIN)/python benchmarks/rollout_speed.py
+	$(BIN)/python benchmarks/learning.py
+
+clean:
+	rm -rf $(VENV) runs benchmarks/results .pytest_cache

@@ -1,0 +1,177 @@
+"""The learning loop: imitation, then policy improvement, roll-outs through an evaluator.
+
+The loop does not know where roll-outs run. An *evaluator* maps a batch of weight
+vectors to their roll-out results in the same order; :class:`InProcessEvaluator` runs
+them here, one after the other, and the distributed evaluator (over Zenoh) runs them on
+workers. Whatever the evaluator, the same task, algorithm and seed give the same
+weights bit for bit: all randomness is drawn by the learner, and a roll-out is a pure
+function of (task, weights).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from dataclasses import dataclass, field
+from typing import Callable, Protocol, Sequence
+
+import numpy as np
+
+from skillbus.costs import PART_NAMES
+from skillbus.demos import Demonstration, simulate_demos
+from skillbus.learners import make_learner, relative_change
+from skillbus.promp import ProMP
+from skillbus.rollout import RolloutResult, rollout
+from skillbus.task import Task
+
+__all__ = ["Evaluator", "InProcessEvaluator", "LearnResult", "learn", "imitate", "task_demos"]
+
+
+class Evaluator(Protocol):
+    def evaluate(self, task: Task, weights: np.ndarray, keep_execution: bool = False) -> list[RolloutResult]:
+        """Roll out each row of ``weights`` (shape (K, n_weights)); results in row order."""
+
+
+class InProcessEvaluator:
+    """Roll-outs in this process, one after the other."""
+
+    def evaluate(self, task: Task, weights: np.ndarray, keep_execution: bool = False) -> list[RolloutResult]:
+        return [rollout(task, w, keep_execution=keep_execution) for w in np.asarray(weights)]
+
+
+@dataclass
+class LearnResult:
+    """Everything a run produced.
+
+    Attributes
+    ----------
+    curve : list of dict
+        One row per evaluation of the noise-free mean: row 0 is the imitation result
+        (update 0), row u the policy after update u. Keys: skillbus.runs.CURVE_COLUMNS.
+    promp : ProMP
+    initial_weights, weights : arrays, shape (n_weights,)
+    final : RolloutResult
+        Roll-out of the final weights, with the executed trajectory.
+    stop_reason : str
+    demos : list of Demonstration
+    """
+
+    curve: list[dict]
+    promp: ProMP
+    initial_weights: np.ndarray
+    weights: np.ndarray
+    final: RolloutResult
+    stop_reason: str
+    demos: list[Demonstration] = field(default_factory=list)
+
+    @property
+    def n_rollouts(self) -> int:
+        return int(self.curve[-1]["rollouts"])
+
+
+def task_demos(task: Task) -> list[Demonstration]:
+    """The skill's simulated kinesthetic demonstrations, seeded by ``skill.demo_seed``."""
+    rng = np.random.default_rng(task.skill.demo_seed)
+    s = task.skill
+    return simulate_demos(s.start, s.goal, s.duration, s.n_demos, rng, variation=s.demo_variation)
+
+
+def imitate(task: Task, demos: Sequence[Demonstration]) -> ProMP:
+    """Imitation (Sect. 2): the ProMP of the demonstrations, with the task's prior."""
+    p = task.promp
+    return ProMP.from_demos(
+        [(d.t, d.q) for d in demos], p.n_basis, task.skill.duration, ridge=p.ridge, prior_std=p.prior_std
+    )
+
+
+def _row(update: int, rollouts: int, sigma: float, result: RolloutResult, wall: float) -> dict:
+    row = {
+        "update": update,
+        "rollouts": rollouts,
+        "sigma": sigma,
+        "cost": result.cost.total,
+        "via_point_error": result.cost.max_via_point_error,
+        "tracking_error": result.tracking_error,
+        "wall_time": wall,
+    }
+    row.update({name: result.cost.parts[name] for name in PART_NAMES})
+    return row
+
+
+def learn(
+    task: Task,
+    algorithm: str,
+    seed: int,
+    evaluator: Evaluator | None = None,
+    demos: Sequence[Demonstration] | None = None,
+    max_updates: int | None = None,
+    on_update: Callable[[dict], None] | None = None,
+) -> LearnResult:
+    """Learn the task: imitation, then PI2, Bayesian-PI2 or one-shot conditioning.
+
+    Parameters
+    ----------
+    task : Task
+    algorithm : {"bayes-pi2", "pi2", "conditioning"}
+    seed : int
+        Seeds the learner's exploration noise.
+    evaluator : Evaluator, optional
+        Where roll-outs run; in-process by default.
+    demos : sequence of Demonstration, optional
+        Defaults to the skill's simulated demonstrations.
+    max_updates : int, optional
+        Overrides ``task.learner.max_updates``.
+    on_update : callable, optional
+        Called with each curve row as soon as it is known.
+    """
+    evaluator = evaluator or InProcessEvaluator()
+    if max_updates is not None:
+        task = dataclasses.replace(task, learner=dataclasses.replace(task.learner, max_updates=max_updates))
+    demos = list(demos) if demos is not None else task_demos(task)
+    started = time.perf_counter()
+
+    # 1. Imitation: the ProMP of the demonstrations; its mean is the first policy.
+    promp = imitate(task, demos)
+    learner = make_learner(
+        algorithm, promp, task.via_points, task.time_grid(), task.learner, np.random.default_rng(seed)
+    )
+    mean_result = evaluator.evaluate(task, learner.weights[None, :])[0]
+    curve = [_row(0, 0, learner.sigma, mean_result, time.perf_counter() - started)]
+    if on_update:
+        on_update(curve[-1])
+
+    rollouts = 0
+    stop_reason = "max_updates"
+    while not learner.finished:
+        # 2. Sample the K perturbed policies of this update.
+        batch = learner.ask()
+        # 3. Roll them out and cost what the robot executed.
+        results = evaluator.evaluate(task, batch)
+        rollouts += len(results)
+        costs = np.array([r.cost.per_step for r in results]).reshape(len(results), task.n_steps)
+        # 4. Update the policy from the per-step costs.
+        sigma_used = learner.sigma
+        weights = learner.tell(costs)
+        # 5. Evaluate the noise-free policy: the learning curve.
+        mean_result = evaluator.evaluate(task, weights[None, :])[0]
+        curve.append(_row(learner.n_updates, rollouts, sigma_used, mean_result, time.perf_counter() - started))
+        if on_update:
+            on_update(curve[-1])
+        # 6. Stop when the cost no longer changes (Algorithm 1, line 7).
+        tol = task.learner.stop_rel_change
+        if tol > 0 and len(curve) >= 3 and relative_change(curve[-2]["cost"], curve[-1]["cost"]) < tol:
+            stop_reason = "converged"
+            break
+    if algorithm == "conditioning":
+        stop_reason = "one_shot"
+
+    final = evaluator.evaluate(task, learner.weights[None, :], keep_execution=True)[0]
+    return LearnResult(
+        curve=curve,
+        promp=promp,
+        initial_weights=np.array(promp.mean),
+        weights=np.array(learner.weights),
+        final=final,
+        stop_reason=stop_reason,
+        demos=demos,
+    )

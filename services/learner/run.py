@@ -1,0 +1,166 @@
+"""`skillbus learn`: learn a task in this process and write a run folder.
+
+    skillbus learn tasks/paper_5_1.toml --algorithm bayes-pi2 --seed 0
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import datetime as _dt
+import platform
+import sys
+from dataclasses import dataclass
+from importlib.metadata import version
+from pathlib import Path
+
+import numpy as np
+
+from skillbus.learners import ALGORITHMS
+from skillbus.rollout import simulator
+from skillbus.runs import RunWriter, default_run_dir
+from skillbus.task import Task, load_task
+
+from .loop import LearnResult, learn
+
+__all__ = ["LearnConfig", "add_arguments", "config_from_args", "run"]
+
+
+@dataclass(frozen=True)
+class LearnConfig:
+    """A validated `skillbus learn` invocation."""
+
+    task_path: Path
+    algorithm: str = "bayes-pi2"
+    seed: int = 0
+    updates: int | None = None
+    out: Path | None = None
+    runs_root: Path = Path("runs")
+    progress: bool = True
+
+    def __post_init__(self) -> None:
+        if self.algorithm not in ALGORITHMS:
+            raise ValueError(f"unknown algorithm '{self.algorithm}', expected one of {', '.join(ALGORITHMS)}")
+        if self.updates is not None and self.updates < 1:
+            raise ValueError(f"--updates is {self.updates}, expected at least 1")
+        if self.seed < 0:
+            raise ValueError(f"--seed is {self.seed}, expected a non-negative integer")
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("task", type=Path, help="task file (TOML), e.g. tasks/paper_5_1.toml")
+    parser.add_argument("--algorithm", choices=ALGORITHMS, default="bayes-pi2")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the exploration noise")
+    parser.add_argument("--updates", type=int, default=None, help="maximum number of updates (overrides the task)")
+    parser.add_argument("--out", type=Path, default=None, help="run folder (default: runs/<task>_<algorithm>_s<seed>_<time>)")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def config_from_args(args: argparse.Namespace) -> LearnConfig:
+    return LearnConfig(
+        task_path=args.task,
+        algorithm=args.algorithm,
+        seed=args.seed,
+        updates=args.updates,
+        out=args.out,
+        progress=not args.no_progress,
+    )
+
+
+def _versions() -> dict[str, str]:
+    out = {"python": platform.python_version()}
+    for pkg in ("skillbus", "numpy", "pybullet", "example-robot-data"):
+        try:
+            out[pkg] = version(pkg)
+        except Exception:  # a missing distribution is reported, not fatal
+            out[pkg] = "unknown"
+    return out
+
+
+def _final_arrays(task: Task, result: LearnResult) -> dict[str, np.ndarray]:
+    ex = result.final.execution
+    sim = simulator(task.sim)
+    flange, _ = sim.flange_pose(ex.q)
+    via_q = np.array([v.q for v in task.via_points])
+    via_flange, _ = sim.flange_pose(via_q)
+    return {
+        "promp_mean": np.asarray(result.promp.mean),
+        "promp_cov": np.asarray(result.promp.cov),
+        "initial_weights": result.initial_weights,
+        "weights": result.weights,
+        "t": ex.t,
+        "q_commanded": result.final.q_commanded,
+        "q": ex.q,
+        "qd": ex.qd,
+        "qdd": ex.qdd,
+        "torque": ex.torque,
+        "flange_position": flange,
+        "via_times": np.array([v.time for v in task.via_points]),
+        "via_q": via_q,
+        "via_flange_position": via_flange,
+        "per_step_cost": result.final.cost.per_step,
+    }
+
+
+def run(cfg: LearnConfig) -> Path:
+    """Learn ``cfg.task_path`` and write its run folder; returns the folder."""
+    task = load_task(cfg.task_path)
+    out = cfg.out or default_run_dir(cfg.runs_root, task.name, cfg.algorithm, cfg.seed)
+    max_updates = cfg.updates or task.learner.max_updates
+    writer = RunWriter(Path(out))
+    writer.start(
+        task.source,
+        {
+            "task": task.name,
+            "task_file": str(cfg.task_path),
+            "task_digest": task.digest(),
+            "algorithm": cfg.algorithm,
+            "seed": cfg.seed,
+            "max_updates": 1 if cfg.algorithm == "conditioning" else max_updates,
+            "started": _dt.datetime.now(_dt.timezone.utc).isoformat(),
+            "host": platform.node(),
+            "versions": _versions(),
+        },
+    )
+    bar = None
+    if cfg.progress and cfg.algorithm != "conditioning":
+        from tqdm import tqdm
+
+        bar = tqdm(total=max_updates, desc=f"{task.name} {cfg.algorithm}", unit="update", file=sys.stderr)
+
+    def on_update(row: dict) -> None:
+        writer.add_update(row)
+        if bar is not None:
+            if row["update"] > 0:
+                bar.update(1)
+            bar.set_postfix_str(f"cost {row['cost']:.4g}  via-point error {row['via_point_error']:.2e} rad")
+
+    try:
+        result = learn(task, cfg.algorithm, cfg.seed, max_updates=cfg.updates, on_update=on_update)
+    except BaseException as exc:
+        writer.fail(f"{type(exc).__name__}: {exc}")
+        raise
+    finally:
+        if bar is not None:
+            bar.close()
+    writer.write_demos(result.demos)
+    last = result.curve[-1]
+    writer.finish(
+        _final_arrays(task, result),
+        {
+            "finished": _dt.datetime.now(_dt.timezone.utc).isoformat(),
+            "stop_reason": result.stop_reason,
+            "updates": int(last["update"]),
+            "rollouts": result.n_rollouts,
+            "final": {
+                "cost": result.final.cost.total,
+                "parts": result.final.cost.parts,
+                "via_point_error": result.final.cost.max_via_point_error,
+                "via_point_error_per_joint": np.abs(result.final.cost.via_point_error).tolist(),
+                "tracking_error": result.final.tracking_error,
+            },
+            "initial": {"cost": result.curve[0]["cost"], "via_point_error": result.curve[0]["via_point_error"]},
+            "wall_time_s": last["wall_time"],
+        },
+    )
+    return Path(out)

@@ -1,0 +1,97 @@
+"""The `skillbus` command: one entry point, a subcommand per service and tool.
+
+    skillbus learn tasks/paper_5_1.toml --algorithm bayes-pi2 --seed 0
+    skillbus check tasks/paper_5_2.toml
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+import numpy as np
+
+__all__ = ["main", "build_parser"]
+
+
+def _cmd_learn(args: argparse.Namespace) -> int:
+    from skillbus_learner.run import config_from_args, run
+
+    out = run(config_from_args(args))
+    print(f"run written to {out}")
+    return 0
+
+
+def _cmd_check(args: argparse.Namespace) -> int:
+    """Validate a task file and check its poses against the UR5 model."""
+    from .task import load_task
+    from .ur5 import JOINT_NAMES, UR5Sim, joint_limits
+
+    task = load_task(args.task)
+    limits = joint_limits()
+    print(f"task '{task.name}' ({args.task}) is valid; digest {task.digest()[:16]}")
+    print(f"  {task.description}")
+    poses = [("start", 0.0, np.array(task.skill.start))]
+    poses += [(f"via-point {i}", v.time, v.q) for i, v in enumerate(task.via_points)]
+    poses += [("goal", task.skill.duration, np.array(task.skill.goal))]
+    problems = 0
+    with UR5Sim() as sim:
+        for name, t, q in poses:
+            check = sim.check_configuration(q)
+            pos, _ = sim.flange_pose(q)
+            notes = []
+            if not check["within_limits"]:
+                notes.append("outside the joint limits")
+            if check["self_collisions"]:
+                notes.append(f"self-collision {check['self_collisions']}")
+            if check["floor_penetration"] > 0:
+                notes.append(f"{check['lowest_link']} {check['floor_penetration']:.3f} m below the base plane")
+            problems += bool(notes)
+            print(f"  {name:12s} t={t:4.2f} s  flange ({pos[0]:+.3f}, {pos[1]:+.3f}, {pos[2]:+.3f}) m  "
+                  + ("; ".join(notes) if notes else "ok"))
+    # Average joint speed each leg needs, against the URDF's velocity limits.
+    for (a, ta, qa), (b, tb, qb) in zip(poses[:-1], poses[1:]):
+        speed = np.abs(qb - qa) / max(tb - ta, 1e-9)
+        worst = int(np.argmax(speed / limits["velocity"]))
+        flag = ""
+        if speed[worst] > limits["velocity"][worst]:
+            flag = "  exceeds the velocity limit"
+            problems += 1
+        print(f"  {a} -> {b}: mean speed up to {speed[worst]:.2f} rad/s on {JOINT_NAMES[worst]}"
+              f" (limit {limits['velocity'][worst]:.2f}){flag}")
+    print(f"{problems} problem(s) found")
+    return 1 if problems and args.strict else 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="skillbus", description="Fast robot skill learning on a UR5.")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    from skillbus_learner.run import add_arguments as learn_arguments
+
+    p = sub.add_parser("learn", help="learn a task in this process and write a run folder")
+    learn_arguments(p)
+    p.set_defaults(func=_cmd_learn)
+
+    p = sub.add_parser("check", help="validate a task file and check its poses on the UR5 model")
+    p.add_argument("task")
+    p.add_argument("--strict", action="store_true", help="exit 1 when a problem is found")
+    p.set_defaults(func=_cmd_check)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return args.func(args)
+    except (ValueError, OSError, RuntimeError) as exc:
+        print(f"skillbus {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"skillbus {args.command}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,99 @@
+"""One roll-out: (task, weights) -> result. What a rollout worker calls, unchanged.
+
+The ProMP weights give the commanded trajectory (positions, velocities and
+accelerations from the analytic basis derivatives); the simulated UR5 executes it from
+rest at the skill's start; the cost (Eq. 17) is computed from what was executed.
+
+The result depends on (task, weights) only. The one thing kept between calls is a
+per-process cache of loaded simulators (loading the URDF takes ~0.3 s); every execution
+restores the simulator to its freshly loaded state first, so the cache cannot change a
+result (tests/test_ur5.py checks this bit for bit, in one and in two processes).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .costs import CostResult, via_point_cost
+from .promp import BasisFunctions, trajectory
+from .task import Task
+from .ur5 import Execution, SimConfig, UR5Sim
+
+__all__ = ["RolloutResult", "rollout", "commanded_trajectory", "simulator"]
+
+_SIMULATORS: dict[SimConfig, UR5Sim] = {}
+
+
+def simulator(config: SimConfig) -> UR5Sim:
+    """The process's simulator for ``config``, created on first use."""
+    sim = _SIMULATORS.get(config)
+    if sim is None:
+        sim = _SIMULATORS[config] = UR5Sim(config)
+    return sim
+
+
+@dataclass(frozen=True)
+class RolloutResult:
+    """Outcome of one roll-out.
+
+    Attributes
+    ----------
+    cost : CostResult
+        Per-step cost, named parts and via-point errors, from the executed motion.
+    tracking_error : float
+        Largest |executed - commanded| joint position over the roll-out (rad).
+    execution : Execution or None
+        The executed trajectory, when asked for.
+    q_commanded : array, shape (n_steps, 6), or None
+        The commanded positions, when the execution is kept.
+    """
+
+    cost: CostResult
+    tracking_error: float
+    execution: Execution | None = None
+    q_commanded: np.ndarray | None = None
+
+
+def commanded_trajectory(task: Task, weights: np.ndarray):
+    """q, qd, qdd commanded by ``weights`` at the task's control times, each (n_steps, 6)."""
+    basis = BasisFunctions(task.promp.n_basis, task.skill.duration)
+    return trajectory(basis, weights, task.time_grid(), n_joints=6)
+
+
+def rollout(task: Task, weights: np.ndarray, keep_execution: bool = False) -> RolloutResult:
+    """Execute ``weights`` on the simulated UR5 and cost what it did.
+
+    Parameters
+    ----------
+    task : Task
+    weights : array, shape (6 * n_basis,)
+        Joint-major stacked ProMP weights.
+    keep_execution : bool
+        Keep the executed trajectory in the result (costly to ship over the bus).
+
+    Returns
+    -------
+    RolloutResult
+    """
+    weights = np.asarray(weights, dtype=float)
+    if not np.all(np.isfinite(weights)):
+        raise ValueError("weights contain NaN or inf, expected finite values")
+    q_cmd, qd_cmd, qdd_cmd = commanded_trajectory(task, weights)
+    executed = simulator(task.sim).execute(q_cmd, qd_cmd, np.array(task.skill.start))
+    cost = via_point_cost(
+        executed.q,
+        executed.qd,
+        executed.qdd,
+        qdd_cmd,
+        task.sim.control_rate,
+        [v.time for v in task.via_points],
+        np.array([v.q for v in task.via_points]),
+        np.array(task.skill.goal),
+        task.cost,
+    )
+    tracking = float(np.abs(executed.q[1:] - q_cmd[1:]).max())
+    if keep_execution:
+        return RolloutResult(cost, tracking, executed, q_cmd)
+    return RolloutResult(cost, tracking)

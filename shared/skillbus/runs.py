@@ -1,0 +1,120 @@
+"""Run folders: what a learning run leaves on disk (format in docs/run-format.md).
+
+    <run>/run.json      what ran (task, algorithm, seed, versions), how it ended, final numbers
+    <run>/task.toml     the task file as it was read
+    <run>/curve.csv     one row per update: cost of the noise-free mean, its parts, errors
+    <run>/result.npz    ProMP, initial and final weights, final executed trajectory
+    <run>/demos.npz     the demonstrations the ProMP was learned from
+
+curve.csv is appended and flushed after every update, so a run that is stopped keeps
+its curve so far; the other files are written when the run ends, each through a
+temporary file and an atomic rename, so a reader never sees half a file.
+"""
+
+from __future__ import annotations
+
+import csv
+import datetime as _dt
+import io
+import json
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+
+from .costs import PART_NAMES
+
+__all__ = ["RUN_FORMAT", "CURVE_COLUMNS", "RunWriter", "read_curve", "read_run", "default_run_dir"]
+
+RUN_FORMAT = 1
+CURVE_COLUMNS = (
+    "update",
+    "rollouts",
+    "sigma",
+    "cost",
+    *PART_NAMES,
+    "via_point_error",
+    "tracking_error",
+    "wall_time",
+)
+
+
+def default_run_dir(root: str | Path, task_name: str, algorithm: str, seed: int) -> Path:
+    """runs/<task>_<algorithm>_s<seed>_<UTC timestamp>."""
+    stamp = _dt.datetime.now(_dt.timezone.utc).strftime("%Y%m%d-%H%M%S-%f")
+    return Path(root) / f"{task_name}_{algorithm}_s{seed}_{stamp}"
+
+
+def _atomic_write(path: Path, data: bytes) -> None:
+    tmp = path.with_name(f".{path.name}.tmp")
+    with open(tmp, "wb") as f:
+        f.write(data)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def _npz_bytes(arrays: dict[str, np.ndarray]) -> bytes:
+    buf = io.BytesIO()
+    np.savez(buf, **arrays)
+    return buf.getvalue()
+
+
+@dataclass
+class RunWriter:
+    """Writes one run folder. Create it, ``start()``, ``add_update()`` per update, ``finish()``."""
+
+    path: Path
+
+    def start(self, task_source: str, meta: dict[str, Any]) -> None:
+        self.path.mkdir(parents=True, exist_ok=False)
+        _atomic_write(self.path / "task.toml", task_source.encode())
+        self._meta = {"format": RUN_FORMAT, **meta, "status": "running"}
+        _atomic_write(self.path / "run.json", json.dumps(self._meta, indent=2).encode())
+        self._curve = open(self.path / "curve.csv", "w", newline="")
+        self._writer = csv.DictWriter(self._curve, fieldnames=CURVE_COLUMNS)
+        self._writer.writeheader()
+        self._curve.flush()
+
+    def add_update(self, row: dict[str, float]) -> None:
+        self._writer.writerow({k: (repr(float(row[k])) if k not in ("update", "rollouts") else int(row[k]))
+                               for k in CURVE_COLUMNS})
+        self._curve.flush()
+
+    def write_demos(self, demos: Sequence) -> None:
+        arrays = {}
+        for i, d in enumerate(demos):
+            arrays[f"t_{i:03d}"] = d.t
+            arrays[f"q_{i:03d}"] = d.q
+        _atomic_write(self.path / "demos.npz", _npz_bytes(arrays))
+
+    def finish(self, arrays: dict[str, np.ndarray], summary: dict[str, Any]) -> None:
+        self._curve.close()
+        _atomic_write(self.path / "result.npz", _npz_bytes(arrays))
+        self._meta.update(summary)
+        self._meta["status"] = "finished"
+        _atomic_write(self.path / "run.json", json.dumps(self._meta, indent=2).encode())
+
+    def fail(self, reason: str) -> None:
+        if not self._curve.closed:
+            self._curve.close()
+        self._meta.update({"status": "failed", "error": reason})
+        _atomic_write(self.path / "run.json", json.dumps(self._meta, indent=2).encode())
+
+
+def read_curve(run: str | Path) -> dict[str, np.ndarray]:
+    """curve.csv as columns, each an array of shape (n_rows,)."""
+    with open(Path(run) / "curve.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    return {k: np.array([float(r[k]) for r in rows]) for k in CURVE_COLUMNS}
+
+
+def read_run(run: str | Path) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
+    """(run.json, result.npz arrays) of a finished run."""
+    run = Path(run)
+    meta = json.loads((run / "run.json").read_text())
+    with np.load(run / "result.npz", allow_pickle=False) as data:
+        arrays = {k: data[k] for k in data.files}
+    return meta, arrays

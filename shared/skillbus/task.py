@@ -1,0 +1,292 @@
+"""Task files: the skill, the via-points, the cost, the simulator and the learner.
+
+A task file is TOML (format in docs/tasks.md). Loading validates every field and names
+the bad one ("learner.sigma is -0.1, expected a positive number"); an unknown key is an
+error, never silently ignored.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import tomllib
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .costs import CostWeights
+from .learners import LearnerParams
+from .promp import ViaPoint
+from .ur5 import SimConfig
+
+__all__ = ["TaskError", "SkillSpec", "PrompSpec", "Task", "load_task", "parse_task", "SCHEMA_VERSION"]
+
+SCHEMA_VERSION = 1
+N_JOINTS = 6
+
+
+class TaskError(ValueError):
+    """A task file is malformed; the message names the file and the field."""
+
+
+@dataclass(frozen=True)
+class SkillSpec:
+    """The demonstrated skill: where it starts and ends and how long it takes.
+
+    ``n_demos``, ``demo_seed`` and ``demo_variation`` drive the simulated kinesthetic
+    demonstrations (skillbus.demos) used when no recorded demonstrations are given.
+    """
+
+    name: str
+    start: tuple[float, ...]
+    goal: tuple[float, ...]
+    duration: float
+    n_demos: int = 10
+    demo_seed: int = 0
+    demo_variation: float = 0.08
+
+
+@dataclass(frozen=True)
+class PrompSpec:
+    n_basis: int = 31
+    ridge: float = 1e-6
+    prior_std: float = 0.01
+
+
+@dataclass(frozen=True)
+class Task:
+    """A validated task. Build it with :func:`load_task` or :func:`parse_task`."""
+
+    name: str
+    description: str
+    skill: SkillSpec
+    promp: PrompSpec
+    via_points: tuple[ViaPoint, ...]
+    cost: CostWeights
+    sim: SimConfig
+    learner: LearnerParams
+    source: str = field(default="", compare=False, repr=False)
+
+    @property
+    def n_steps(self) -> int:
+        """Control steps of one roll-out, both ends included."""
+        return int(round(self.skill.duration * self.sim.control_rate)) + 1
+
+    def time_grid(self) -> np.ndarray:
+        """Control times of a roll-out, shape (n_steps,), seconds."""
+        return np.arange(self.n_steps) * self.sim.control_dt
+
+    def to_dict(self) -> dict[str, Any]:
+        """The task as plain data, in the layout of the TOML file."""
+        return {
+            "schema": SCHEMA_VERSION,
+            "name": self.name,
+            "description": self.description,
+            "skill": {**asdict(self.skill), "start": list(self.skill.start), "goal": list(self.skill.goal)},
+            "promp": asdict(self.promp),
+            "via_points": [{"time": v.time, "q": v.q.tolist(), "std": v.std} for v in self.via_points],
+            "cost": asdict(self.cost),
+            "sim": asdict(self.sim),
+            "learner": asdict(self.learner),
+        }
+
+    def digest(self) -> str:
+        """SHA-256 of the canonical JSON of :meth:`to_dict`: the task's identity on the bus."""
+        canon = json.dumps(self.to_dict(), sort_keys=True, separators=(",", ":"))
+        return hashlib.sha256(canon.encode()).hexdigest()
+
+
+# ---------------------------------------------------------------------- parsing
+_TOP_KEYS = {"schema", "name", "description", "skill", "promp", "via_points", "cost", "sim", "learner"}
+_REQUIRED_SECTIONS = ("skill", "via_points")
+
+
+def load_task(path: str | Path) -> Task:
+    """Read and validate a task file."""
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except OSError as exc:
+        raise TaskError(f"task file '{path}' cannot be read: {exc.strerror}") from exc
+    return parse_task(text, origin=str(path))
+
+
+def parse_task(text: str, origin: str = "<task>") -> Task:
+    """Validate the TOML text of a task; errors name ``origin`` and the field."""
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise TaskError(f"{origin}: not valid TOML: {exc}") from exc
+    try:
+        return _build(data, text)
+    except TaskError as exc:
+        raise TaskError(f"{origin}: {exc}") from None
+
+
+def _fail(msg: str) -> None:
+    raise TaskError(msg)
+
+
+def _check_keys(table: Any, name: str, allowed: set[str]) -> dict:
+    if not isinstance(table, dict):
+        _fail(f"'{name}' must be a table, got {type(table).__name__}")
+    unknown = sorted(set(table) - allowed)
+    if unknown:
+        _fail(f"unknown key '{name}.{unknown[0]}', expected one of: {', '.join(sorted(allowed))}")
+    return table
+
+
+def _number(value: Any, name: str) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        _fail(f"{name} is {value!r}, expected a number")
+    if not math.isfinite(value):
+        _fail(f"{name} is {value!r}, expected a finite number")
+    return float(value)
+
+
+def _integer(value: Any, name: str) -> int:
+    if isinstance(value, bool) or not isinstance(value, int):
+        _fail(f"{name} is {value!r}, expected an integer")
+    return int(value)
+
+
+def _boolean(value: Any, name: str) -> bool:
+    if not isinstance(value, bool):
+        _fail(f"{name} is {value!r}, expected true or false")
+    return value
+
+
+def _joints(value: Any, name: str) -> tuple[float, ...]:
+    if not isinstance(value, list):
+        _fail(f"{name} is {value!r}, expected a list of {N_JOINTS} joint positions (rad)")
+    if len(value) != N_JOINTS:
+        _fail(f"{name} has {len(value)} values, expected {N_JOINTS} (one per UR5 joint, rad)")
+    return tuple(_number(v, f"{name}[{i}]") for i, v in enumerate(value))
+
+
+def _typed_section(data: dict, name: str, cls, converters: dict) -> Any:
+    """Build dataclass ``cls`` from table ``data[name]``, defaults for missing keys."""
+    allowed = {f.name for f in fields(cls)}
+    table = _check_keys(data.get(name, {}), name, allowed)
+    kwargs = {key: converters[key](value, f"{name}.{key}") for key, value in table.items()}
+    try:
+        return cls(**kwargs)
+    except ValueError as exc:
+        msg = str(exc)
+        _fail(msg if msg.startswith(f"{name}.") else f"{name}: {msg}")
+
+
+def _build(data: dict, text: str) -> Task:
+    _check_keys(data, "task", _TOP_KEYS)
+    for section in _REQUIRED_SECTIONS:
+        if section not in data:
+            _fail(f"missing section '{section}'")
+    schema = data.get("schema", SCHEMA_VERSION)
+    if schema != SCHEMA_VERSION:
+        _fail(f"schema is {schema!r}, expected {SCHEMA_VERSION}")
+    name = data.get("name", "")
+    if not isinstance(name, str) or not name:
+        _fail(f"name is {name!r}, expected a non-empty string")
+    description = data.get("description", "")
+    if not isinstance(description, str):
+        _fail(f"description is {description!r}, expected a string")
+
+    # [skill]
+    skill_keys = {f.name for f in fields(SkillSpec)}
+    table = _check_keys(data["skill"], "skill", skill_keys)
+    for key in ("name", "start", "goal", "duration"):
+        if key not in table:
+            _fail(f"missing key 'skill.{key}'")
+    if not isinstance(table["name"], str) or not table["name"]:
+        _fail(f"skill.name is {table['name']!r}, expected a non-empty string")
+    duration = _number(table["duration"], "skill.duration")
+    if duration <= 0:
+        _fail(f"skill.duration is {duration}, expected a positive number of seconds")
+    n_demos = _integer(table.get("n_demos", 10), "skill.n_demos")
+    if n_demos < 2:
+        _fail(f"skill.n_demos is {n_demos}, expected at least 2 (a covariance needs two demos)")
+    variation = _number(table.get("demo_variation", 0.08), "skill.demo_variation")
+    if variation < 0:
+        _fail(f"skill.demo_variation is {variation}, expected >= 0 (rad)")
+    skill = SkillSpec(
+        name=table["name"],
+        start=_joints(table["start"], "skill.start"),
+        goal=_joints(table["goal"], "skill.goal"),
+        duration=duration,
+        n_demos=n_demos,
+        demo_seed=_integer(table.get("demo_seed", 0), "skill.demo_seed"),
+        demo_variation=variation,
+    )
+
+    promp = _typed_section(
+        data, "promp", PrompSpec, {"n_basis": _integer, "ridge": _number, "prior_std": _number}
+    )
+    if promp.n_basis < 2:
+        _fail(f"promp.n_basis is {promp.n_basis}, expected at least 2")
+    if promp.ridge < 0:
+        _fail(f"promp.ridge is {promp.ridge}, expected >= 0")
+    if promp.prior_std < 0:
+        _fail(f"promp.prior_std is {promp.prior_std}, expected >= 0 (rad)")
+
+    cost = _typed_section(data, "cost", CostWeights, {k: _number for k in ("accel", "via_point", "terminal")})
+    sim = _typed_section(
+        data,
+        "sim",
+        SimConfig,
+        {
+            "control_rate": _number,
+            "physics_substeps": _integer,
+            "position_gain": _number,
+            "velocity_gain": _number,
+            "gravity": _number,
+            "velocity_feedforward": _boolean,
+        },
+    )
+    learner_conv = {
+        "n_rollouts": _integer,
+        "sigma": _number,
+        "sigma_decay": _number,
+        "h": _number,
+        "window_half_width": _integer,
+        "control_weight": _number,
+        "stop_rel_change": _number,
+        "max_updates": _integer,
+    }
+    learner = _typed_section(data, "learner", LearnerParams, learner_conv)
+
+    # [[via_points]]
+    vps = data["via_points"]
+    if not isinstance(vps, list) or not vps:
+        _fail("via_points must be a non-empty array of tables ([[via_points]])")
+    via_points = []
+    for i, vp in enumerate(vps):
+        label = f"via_points[{i}]"
+        _check_keys(vp, label, {"time", "q", "std"})
+        for key in ("time", "q"):
+            if key not in vp:
+                _fail(f"missing key '{label}.{key}'")
+        time = _number(vp["time"], f"{label}.time")
+        if not 0.0 <= time <= duration:
+            _fail(f"{label}.time is {time}, expected a time within [0, {duration}] s (skill.duration)")
+        std = _number(vp.get("std", 1e-3), f"{label}.std")
+        if std < 0:
+            _fail(f"{label}.std is {std}, expected >= 0 (rad)")
+        via_points.append(ViaPoint(time=time, q=np.array(_joints(vp["q"], f"{label}.q")), std=std))
+    times = [v.time for v in via_points]
+    if times != sorted(times) or len(set(times)) != len(times):
+        _fail(f"via_points times {times} must be strictly increasing")
+
+    return Task(
+        name=name,
+        description=description,
+        skill=skill,
+        promp=promp,
+        via_points=tuple(via_points),
+        cost=cost,
+        sim=sim,
+        learner=learner,
+        source=text,
+    )
