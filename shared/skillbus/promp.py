@@ -168,20 +168,34 @@ def fit_weights(
     return W.T.reshape(-1).copy()
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class ViaPoint:
-    """A joint-space via-point: pass ``q`` at ``time`` with tolerance ``std`` (rad)."""
+    """A joint-space via-point: pass ``q`` at ``time`` with tolerance ``std`` (rad).
+
+    ``q`` is stored read-only. Compared by value (time, q, std) and hashable.
+    """
 
     time: float
     q: np.ndarray
     std: float = 0.0
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "q", np.array(self.q, dtype=float))
+        q = np.array(self.q, dtype=float)
+        q.setflags(write=False)
+        object.__setattr__(self, "q", q)
         if self.q.ndim != 1:
             raise ValueError(f"via-point q has shape {self.q.shape}, expected (n_joints,)")
         if self.std < 0:
             raise ValueError(f"via-point std is {self.std}, expected >= 0")
+
+    def _key(self) -> tuple:
+        return (float(self.time), tuple(self.q.tolist()), float(self.std))
+
+    def __eq__(self, other: object) -> bool:
+        return isinstance(other, ViaPoint) and self._key() == other._key()
+
+    def __hash__(self) -> int:
+        return hash(self._key())
 
 
 @dataclass(frozen=True)
@@ -371,6 +385,13 @@ def condition_gaussian(
     sigma_y = np.diag(np.concatenate([np.full(promp.n_joints, v.std**2) for v in via_points]))
     cov_H = cov @ H  # (n, d)
     S = sigma_y + H.T @ cov_H  # (d, d), symmetric positive definite
+    cond = np.linalg.cond(S)
+    if not np.isfinite(cond) or cond > 1e12:
+        raise ValueError(
+            f"conditioning is singular (condition number {cond:.1e}): the via-points lie outside "
+            "the span of the covariance; give the ProMP an isotropic prior (promp.prior_std > 0) "
+            "or the via-points a tolerance (std > 0)"
+        )
     K = np.linalg.solve(S, cov_H.T).T  # Sigma H S^-1, S symmetric
     new_mean = mean + K @ (y - H.T @ mean)
     new_cov = cov - K @ cov_H.T

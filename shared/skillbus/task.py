@@ -7,6 +7,7 @@ error, never silently ignored.
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import math
@@ -56,9 +57,12 @@ class PrompSpec:
     prior_std: float = 0.01
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class Task:
-    """A validated task. Build it with :func:`load_task` or :func:`parse_task`."""
+    """A validated task. Build it with :func:`load_task` or :func:`parse_task`.
+
+    Two tasks are equal when their digests are; a task is hashable.
+    """
 
     name: str
     description: str
@@ -95,8 +99,18 @@ class Task:
 
     def digest(self) -> str:
         """SHA-256 of the canonical JSON of :meth:`to_dict`: the task's identity on the bus."""
+        return self._digest
+
+    @functools.cached_property
+    def _digest(self) -> str:
         canon = json.dumps(self.to_dict(), sort_keys=True, separators=(",", ":"))
         return hashlib.sha256(canon.encode()).hexdigest()
+
+    def __eq__(self, other: object) -> bool:
+        return isinstance(other, Task) and self.digest() == other.digest()
+
+    def __hash__(self) -> int:
+        return hash(self.digest())
 
 
 # ---------------------------------------------------------------------- parsing
@@ -185,7 +199,7 @@ def _build(data: dict, text: str) -> Task:
         if section not in data:
             _fail(f"missing section '{section}'")
     schema = data.get("schema", SCHEMA_VERSION)
-    if schema != SCHEMA_VERSION:
+    if isinstance(schema, bool) or not isinstance(schema, int) or schema != SCHEMA_VERSION:
         _fail(f"schema is {schema!r}, expected {SCHEMA_VERSION}")
     name = data.get("name", "")
     if not isinstance(name, str) or not name:
