@@ -125,15 +125,16 @@ def learn(
         Called with each curve row as soon as it is known.
     """
     evaluator = evaluator or InProcessEvaluator()
-    if max_updates is not None:
-        task = dataclasses.replace(task, learner=dataclasses.replace(task.learner, max_updates=max_updates))
+    params = task.learner
+    if max_updates is not None:  # the task itself is unchanged: its digest is its identity on the bus
+        params = dataclasses.replace(params, max_updates=max_updates)
     demos = list(demos) if demos is not None else task_demos(task)
     started = time.perf_counter()
 
     # 1. Imitation: the ProMP of the demonstrations; its mean is the first policy.
     promp = imitate(task, demos)
     learner = make_learner(
-        algorithm, promp, task.via_points, task.time_grid(), task.learner, np.random.default_rng(seed)
+        algorithm, promp, task.via_points, task.time_grid(), params, np.random.default_rng(seed)
     )
     mean_result = evaluator.evaluate(task, learner.weights[None, :])[0]
     curve = [_row(0, 0, learner.sigma, mean_result, time.perf_counter() - started)]
@@ -157,11 +158,14 @@ def learn(
         curve.append(_row(learner.n_updates, rollouts, sigma_used, mean_result, time.perf_counter() - started))
         if on_update:
             on_update(curve[-1])
-        # 6. Stop when the cost no longer changes (Algorithm 1, line 7).
-        tol = task.learner.stop_rel_change
-        if tol > 0 and len(curve) >= 3 and relative_change(curve[-2]["cost"], curve[-1]["cost"]) < tol:
-            stop_reason = "converged"
-            break
+        # 6. Stop when the cost no longer changes (Algorithm 1, line 7), for stop_window
+        #    updates in a row.
+        tol, window = params.stop_rel_change, params.stop_window
+        if tol > 0 and len(curve) > window + 1:
+            recent = [c["cost"] for c in curve[-window - 1 :]]
+            if all(relative_change(a, b) < tol for a, b in zip(recent[:-1], recent[1:])):
+                stop_reason = "converged"
+                break
     if algorithm == "conditioning":
         stop_reason = "one_shot"
 

@@ -1,6 +1,10 @@
-"""`skillbus learn`: learn a task in this process and write a run folder.
+"""`skillbus learn`: learn a task and write a run folder.
 
     skillbus learn tasks/paper_5_1.toml --algorithm bayes-pi2 --seed 0
+    skillbus learn tasks/paper_5_1.toml --distributed --connect tcp/127.0.0.1:7447
+
+Without ``--distributed`` the roll-outs run in this process; with it they run on the
+rollout workers of the bus (`skillbus worker`), with bit-identical results.
 """
 
 from __future__ import annotations
@@ -17,11 +21,14 @@ from pathlib import Path
 import numpy as np
 
 from skillbus.learners import ALGORITHMS
+from skillbus.messages import Status
 from skillbus.rollout import simulator
 from skillbus.runs import RunWriter, default_run_dir
 from skillbus.task import Task, load_task
+from skillbus.transport import TransportConfig, add_transport_args, open_session, transport_from_args
 
-from .loop import LearnResult, learn
+from .bus import BusConfig, BusEvaluator
+from .loop import InProcessEvaluator, LearnResult, learn
 
 __all__ = ["LearnConfig", "add_arguments", "config_from_args", "run"]
 
@@ -37,6 +44,9 @@ class LearnConfig:
     out: Path | None = None
     runs_root: Path = Path("runs")
     progress: bool = True
+    distributed: bool = False
+    transport: TransportConfig = TransportConfig()
+    bus: BusConfig = BusConfig()
 
     def __post_init__(self) -> None:
         if self.algorithm not in ALGORITHMS:
@@ -54,6 +64,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--updates", type=int, default=None, help="maximum number of updates (overrides the task)")
     parser.add_argument("--out", type=Path, default=None, help="run folder (default: runs/<task>_<algorithm>_s<seed>_<time>)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    g = parser.add_argument_group("distributed (roll-outs on `skillbus worker` processes over Zenoh)")
+    g.add_argument("--distributed", action="store_true", help="run the roll-outs on the bus's workers")
+    g.add_argument("--rollout-timeout", type=float, default=BusConfig.rollout_timeout,
+                   help="seconds before a roll-out without a result is sent to another worker")
+    g.add_argument("--no-worker-timeout", type=float, default=BusConfig.no_worker_timeout,
+                   help="seconds to wait for a live worker before failing")
+    add_transport_args(parser)
 
 
 def config_from_args(args: argparse.Namespace) -> LearnConfig:
@@ -64,6 +81,9 @@ def config_from_args(args: argparse.Namespace) -> LearnConfig:
         updates=args.updates,
         out=args.out,
         progress=not args.no_progress,
+        distributed=args.distributed,
+        transport=transport_from_args(args),
+        bus=BusConfig(rollout_timeout=args.rollout_timeout, no_worker_timeout=args.no_worker_timeout),
     )
 
 
@@ -122,6 +142,15 @@ def run(cfg: LearnConfig) -> Path:
             "versions": _versions(),
         },
     )
+    session = evaluator = None
+    if cfg.distributed:
+        session = open_session(cfg.transport)
+        status = Status(
+            run_id=Path(out).name, task=task.name, algorithm=cfg.algorithm, seed=cfg.seed, state="starting",
+            update=0, max_updates=max_updates, cost=float("nan"), via_point_error=float("nan"), workers_alive=0,
+            rollouts=0, rollouts_per_second=0.0, redispatched=0, duplicates=0, rejected=0, time=0.0,
+        )
+        evaluator = BusEvaluator(session, Path(out).name, task, cfg.bus, status)
     bar = None
     if cfg.progress and cfg.algorithm != "conditioning":
         from tqdm import tqdm
@@ -130,19 +159,32 @@ def run(cfg: LearnConfig) -> Path:
 
     def on_update(row: dict) -> None:
         writer.add_update(row)
+        if evaluator is not None:
+            evaluator.publish_status(state="running", update=int(row["update"]), cost=row["cost"],
+                                     via_point_error=row["via_point_error"])
         if bar is not None:
             if row["update"] > 0:
                 bar.update(1)
             bar.set_postfix_str(f"cost {row['cost']:.4g}  via-point error {row['via_point_error']:.2e} rad")
 
     try:
-        result = learn(task, cfg.algorithm, cfg.seed, max_updates=cfg.updates, on_update=on_update)
+        result = learn(task, cfg.algorithm, cfg.seed, evaluator=evaluator or InProcessEvaluator(),
+                       max_updates=cfg.updates, on_update=on_update)
+        bus_stats = None
+        if evaluator is not None:
+            evaluator.publish_status(state="finished")
+            bus_stats = {k: getattr(evaluator.status, k) for k in
+                         ("workers_alive", "rollouts", "rollouts_per_second", "redispatched", "duplicates", "rejected")}
     except BaseException as exc:
         writer.fail(f"{type(exc).__name__}: {exc}")
         raise
     finally:
         if bar is not None:
             bar.close()
+        if evaluator is not None:
+            evaluator.close()
+        if session is not None:
+            session.close()
     writer.write_demos(result.demos)
     last = result.curve[-1]
     writer.finish(
@@ -161,6 +203,7 @@ def run(cfg: LearnConfig) -> Path:
             },
             "initial": {"cost": result.curve[0]["cost"], "via_point_error": result.curve[0]["via_point_error"]},
             "wall_time_s": last["wall_time"],
+            "bus": bus_stats,
         },
     )
     return Path(out)

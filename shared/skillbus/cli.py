@@ -2,11 +2,14 @@
 
     skillbus learn tasks/paper_5_1.toml --algorithm bayes-pi2 --seed 0
     skillbus check tasks/paper_5_2.toml
+    skillbus router & skillbus worker & skillbus learn tasks/paper_5_1.toml --distributed
+    skillbus status
 """
 
 from __future__ import annotations
 
 import argparse
+import logging
 import sys
 
 import numpy as np
@@ -63,6 +66,27 @@ def _cmd_check(args: argparse.Namespace) -> int:
     return 1 if problems and args.strict else 0
 
 
+def _cmd_router(args: argparse.Namespace) -> int:
+    from .router import run_router
+    from .transport import transport_from_args
+
+    return run_router(transport_from_args(args))
+
+
+def _cmd_worker(args: argparse.Namespace) -> int:
+    from skillbus_worker.worker import config_from_args, run
+
+    return run(config_from_args(args))
+
+
+def _cmd_status(args: argparse.Namespace) -> int:
+    from .status import collect_status, format_status
+    from .transport import transport_from_args
+
+    print(format_status(*collect_status(transport_from_args(args), timeout=args.timeout)))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="skillbus", description="Fast robot skill learning on a UR5.")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
@@ -77,12 +101,33 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("task")
     p.add_argument("--strict", action="store_true", help="exit 1 when a problem is found")
     p.set_defaults(func=_cmd_check)
+
+    from .transport import add_transport_args
+    from skillbus_worker.worker import add_arguments as worker_arguments
+
+    p = sub.add_parser("router", help="run a Zenoh router (default tcp/127.0.0.1:7447)")
+    add_transport_args(p, mode="router")
+    p.set_defaults(func=_cmd_router)
+
+    p = sub.add_parser("worker", help="run rollout workers (default one per core)")
+    worker_arguments(p)
+    p.set_defaults(func=_cmd_worker)
+
+    p = sub.add_parser("learner", help="learn with roll-outs on the bus (= learn --distributed)")
+    learn_arguments(p)
+    p.set_defaults(func=_cmd_learn, distributed=True)
+
+    p = sub.add_parser("status", help="print the live runs and workers on the bus")
+    p.add_argument("--timeout", type=float, default=2.0, help="seconds to wait for answers")
+    add_transport_args(p)
+    p.set_defaults(func=_cmd_status)
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s[%(process)d] %(levelname)s %(message)s")
     try:
         return args.func(args)
     except (ValueError, OSError, RuntimeError) as exc:

@@ -52,8 +52,12 @@ class LearnerParams:
     control_weight : float
         r of R = r I in the control-cost term of Eq. 8.
     stop_rel_change : float
-        Stop when the relative change of the noise-free cost between two updates falls
-        below this (Algorithm 1, line 7); 0 disables the test.
+        Stop when the relative change of the noise-free cost between two updates stays
+        below this for ``stop_window`` updates in a row (Algorithm 1, line 7); 0 disables
+        the test.
+    stop_window : int
+        Consecutive updates the change must stay small: one small change happens by
+        chance while PI2 is still far from the via-point.
     max_updates : int
         Upper bound on the number of updates.
     """
@@ -65,6 +69,7 @@ class LearnerParams:
     window_half_width: int = 5
     control_weight: float = 0.0
     stop_rel_change: float = 1e-4
+    stop_window: int = 5
     max_updates: int = 100
 
     def __post_init__(self) -> None:
@@ -84,6 +89,8 @@ class LearnerParams:
             raise ValueError(f"learner.control_weight is {self.control_weight!r}, expected >= 0")
         if not (np.isfinite(self.stop_rel_change) and self.stop_rel_change >= 0):
             raise ValueError(f"learner.stop_rel_change is {self.stop_rel_change!r}, expected >= 0")
+        if not (isinstance(self.stop_window, int) and self.stop_window >= 1):
+            raise ValueError(f"learner.stop_window is {self.stop_window!r}, expected an integer >= 1")
         if not (isinstance(self.max_updates, int) and self.max_updates >= 1):
             raise ValueError(f"learner.max_updates is {self.max_updates!r}, expected an integer >= 1")
 

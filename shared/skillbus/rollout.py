@@ -12,12 +12,13 @@ result (tests/test_ur5.py checks this bit for bit, in one and in two processes).
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
 
 from .costs import CostResult, via_point_cost
-from .promp import BasisFunctions, trajectory
+from .promp import BasisFunctions
 from .task import Task
 from .ur5 import Execution, SimConfig, UR5Sim
 
@@ -56,10 +57,25 @@ class RolloutResult:
     q_commanded: np.ndarray | None = None
 
 
+@functools.lru_cache(maxsize=16)
+def _basis_matrices(n_basis: int, duration: float, n_steps: int, control_rate: float):
+    """psi, dpsi/dt, d2psi/dt2 at the control steps, each (n_steps, n_basis), read-only."""
+    t = np.arange(n_steps) * (1.0 / control_rate)  # exactly Task.time_grid()
+    mats = BasisFunctions(n_basis, duration).all(t)
+    for m in mats:
+        m.setflags(write=False)
+    return mats
+
+
 def commanded_trajectory(task: Task, weights: np.ndarray):
     """q, qd, qdd commanded by ``weights`` at the task's control times, each (n_steps, 6)."""
-    basis = BasisFunctions(task.promp.n_basis, task.skill.duration)
-    return trajectory(basis, weights, task.time_grid(), n_joints=6)
+    weights = np.asarray(weights, dtype=float)
+    n_basis = task.promp.n_basis
+    if weights.shape != (6 * n_basis,):
+        raise ValueError(f"weights have shape {weights.shape}, expected ({6 * n_basis},)")
+    psi, psi1, psi2 = _basis_matrices(n_basis, task.skill.duration, task.n_steps, task.sim.control_rate)
+    W = weights.reshape(6, n_basis).T
+    return psi @ W, psi1 @ W, psi2 @ W
 
 
 def rollout(task: Task, weights: np.ndarray, keep_execution: bool = False) -> RolloutResult:

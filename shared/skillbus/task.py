@@ -267,6 +267,7 @@ def _build(data: dict, text: str) -> Task:
         "window_half_width": _integer,
         "control_weight": _number,
         "stop_rel_change": _number,
+        "stop_window": _integer,
         "max_updates": _integer,
     }
     learner = _typed_section(data, "learner", LearnerParams, learner_conv)

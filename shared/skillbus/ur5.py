@@ -265,10 +265,8 @@ class UR5Sim:
         -------
         Execution
         """
-        q_cmd = np.ascontiguousarray(q_cmd, dtype=float)
-        qd_cmd = np.ascontiguousarray(qd_cmd, dtype=float)
-        if not self.config.velocity_feedforward:
-            qd_cmd = np.zeros_like(qd_cmd)
+        q_cmd = np.asarray(q_cmd, dtype=float)
+        qd_cmd = np.asarray(qd_cmd, dtype=float)
         n_steps = q_cmd.shape[0]
         if q_cmd.shape != (n_steps, 6) or qd_cmd.shape != (n_steps, 6):
             raise ValueError(f"commands have shapes {q_cmd.shape}, {qd_cmd.shape}, expected (n, 6)")
@@ -283,29 +281,31 @@ class UR5Sim:
         step = pybullet.stepSimulation
         states = pybullet.getJointStates
         POSITION = pybullet.POSITION_CONTROL
+        # Plain lists: PyBullet converts them faster than numpy rows (hot loop).
+        targets = q_cmd.tolist()
+        velocities = qd_cmd.tolist() if self.config.velocity_feedforward else None
 
         self._reset(np.asarray(start, dtype=float))
         rows = []
         for i in range(1, n_steps):
-            control(
-                robot,
-                joints,
-                POSITION,
-                targetPositions=q_cmd[i],
-                targetVelocities=qd_cmd[i],
-                forces=forces,
-                positionGains=kp,
-                velocityGains=kd,
-                physicsClientId=c,
-            )
+            if velocities is None:  # PyBullet's velocity target then defaults to 0
+                control(robot, joints, POSITION, targetPositions=targets[i], forces=forces,
+                        positionGains=kp, velocityGains=kd, physicsClientId=c)
+            else:
+                control(robot, joints, POSITION, targetPositions=targets[i], targetVelocities=velocities[i],
+                        forces=forces, positionGains=kp, velocityGains=kd, physicsClientId=c)
             for _ in substeps:
                 step(physicsClientId=c)
             rows.append(states(robot, joints, physicsClientId=c))
-        # (position, velocity, reaction forces, applied torque) per joint and step.
-        recorded = np.array([[(s[0], s[1], s[3]) for s in row] for row in rows]).reshape(-1, 6, 3)
-        q = np.vstack([np.asarray(start, dtype=float)[None], recorded[:, :, 0]])
-        qd = np.vstack([np.zeros((1, 6)), recorded[:, :, 1]])
-        torque = np.vstack([np.zeros((1, 6)), recorded[:, :, 2]])
+        # Each joint state is (position, velocity, reaction forces, applied torque).
+        n = len(rows) * 6
+        q = np.empty((n_steps, 6))
+        qd = np.zeros((n_steps, 6))
+        torque = np.zeros((n_steps, 6))
+        q[0] = start
+        q[1:] = np.fromiter((s[0] for row in rows for s in row), float, n).reshape(-1, 6)
+        qd[1:] = np.fromiter((s[1] for row in rows for s in row), float, n).reshape(-1, 6)
+        torque[1:] = np.fromiter((s[3] for row in rows for s in row), float, n).reshape(-1, 6)
         qdd = np.gradient(qd, self.config.control_dt, axis=0)
         t = np.arange(n_steps) * self.config.control_dt
         return Execution(t=t, q=q, qd=qd, qdd=qdd, torque=torque)

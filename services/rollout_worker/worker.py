@@ -1,0 +1,262 @@
+"""`skillbus worker`: stateless PyBullet UR5 roll-out workers on the bus.
+
+    skillbus worker                                  # one process per core, router on this machine
+    skillbus worker -n 4 --connect tcp/10.0.0.5:7447 # four processes, router elsewhere
+
+A worker announces itself with a liveliness token, tells the learners how many roll-outs
+it can take (a credit), and evaluates the jobs it is sent with the same roll-out function
+as the in-process learner. It keeps nothing that matters: a cache of loaded simulators
+and of tasks fetched by digest. Killing it at any moment loses no roll-out: the learner
+sees its token vanish and sends its job to another worker.
+
+``-n N`` starts N worker processes with the spawn method (PyBullet does not survive a
+fork); they stop when the parent stops or dies.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import multiprocessing
+import os
+import queue
+import signal
+import socket
+import threading
+import time
+import uuid
+from collections import OrderedDict
+from dataclasses import dataclass
+
+import msgpack
+import numpy as np
+
+from skillbus.messages import Credit, Job, MessageError, Result, TaskBlob, decode, encode
+from skillbus.rollout import rollout
+from skillbus.task import Task, TaskError, parse_task
+from skillbus.transport import (
+    TransportConfig,
+    add_transport_args,
+    keys,
+    open_session,
+    put,
+    subscribe_to_queue,
+    transport_from_args,
+)
+
+__all__ = ["WorkerConfig", "add_arguments", "config_from_args", "run", "serve"]
+
+log = logging.getLogger("skillbus.worker")
+
+
+@dataclass(frozen=True)
+class WorkerConfig:
+    """A validated `skillbus worker` invocation.
+
+    Attributes
+    ----------
+    transport : TransportConfig
+    processes : int
+        Worker processes to start (default: one per core).
+    credit_interval : float
+        Seconds between credits while idle, so a learner that starts later finds us.
+    task_timeout : float
+        Seconds to wait for a task file fetched by its digest.
+    """
+
+    transport: TransportConfig
+    processes: int = 1
+    credit_interval: float = 0.5
+    task_timeout: float = 5.0
+
+    def __post_init__(self) -> None:
+        if self.processes < 1:
+            raise ValueError(f"-n is {self.processes}, expected at least 1 worker process")
+        if not self.credit_interval > 0:
+            raise ValueError(f"--credit-interval is {self.credit_interval}, expected > 0 s")
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("-n", "--processes", type=int, default=os.cpu_count() or 1,
+                        help="worker processes to start (default: one per core)")
+    parser.add_argument("--credit-interval", type=float, default=0.5, help="seconds between idle credits")
+    add_transport_args(parser)
+
+
+def config_from_args(args: argparse.Namespace) -> WorkerConfig:
+    return WorkerConfig(transport=transport_from_args(args), processes=args.processes,
+                        credit_interval=args.credit_interval)
+
+
+def new_worker_id() -> str:
+    host = "".join(c if c.isalnum() or c in "-_." else "-" for c in socket.gethostname())[:40]
+    return f"{host}-{os.getpid()}-{uuid.uuid4().hex[:6]}"
+
+
+def _error_target(data: bytes) -> tuple[str, int, int, int] | None:
+    """(run_id, batch, index, attempt) of a job that failed to decode, if readable."""
+    try:
+        obj = msgpack.unpackb(data, raw=False)
+        ids = (obj["run_id"], obj["batch"], obj["index"], obj["attempt"])
+        Job.from_wire({**obj, "weights": {"dtype": "<f8", "shape": [0], "data": b""},
+                       "task_digest": "0" * 64, "keep_execution": False})
+        return ids  # type: ignore[return-value]
+    except Exception:
+        return None
+
+
+class _Worker:
+    def __init__(self, cfg: WorkerConfig, worker_id: str, stop: threading.Event) -> None:
+        self.cfg = cfg
+        self.worker_id = worker_id
+        self.stop = stop
+        self.tasks: OrderedDict[str, Task] = OrderedDict()
+        self.served = 0
+        self.errors = 0
+
+    # ------------------------------------------------------------------ serving
+    def serve(self) -> None:
+        session = open_session(self.cfg.transport)
+        inbox: queue.Queue = queue.Queue()
+        try:
+            token = session.liveliness().declare_token(keys.worker(self.worker_id))
+            sub = subscribe_to_queue(session, keys.job(self.worker_id), inbox, "job")
+            self.session = session
+            log.info("worker %s serving (pid %d)", self.worker_id, os.getpid())
+            self._credit(inbox)
+            while not self.stop.is_set():
+                try:
+                    _, _, data = inbox.get(timeout=self.cfg.credit_interval)
+                except queue.Empty:
+                    self._credit(inbox)
+                    continue
+                self._handle(data)
+                self._credit(inbox)
+            sub.undeclare()
+            token.undeclare()
+        finally:
+            session.close()
+            log.info("worker %s stopped after %d roll-outs (%d errors)", self.worker_id, self.served, self.errors)
+
+    def _credit(self, inbox: queue.Queue) -> None:
+        slots = max(0, 1 - inbox.qsize())
+        put(self.session, keys.credit(self.worker_id), encode(Credit(self.worker_id, slots)))
+
+    def _handle(self, data: bytes) -> None:
+        try:
+            job = decode(data, Job)
+        except MessageError as exc:
+            self.errors += 1
+            log.error("rejected a job message: %s", exc)
+            target = _error_target(data)
+            if target is not None:
+                self._reply_error(*target, f"job rejected: {exc}")
+            return
+        try:
+            task = self._task(job.task_digest)
+            expected = 6 * task.promp.n_basis
+            if job.weights.shape != (expected,):
+                raise MessageError(f"weights have shape {job.weights.shape}, expected ({expected},) for task {task.name}")
+            started = time.perf_counter()
+            r = rollout(task, job.weights, keep_execution=job.keep_execution)
+            elapsed = time.perf_counter() - started
+        except (MessageError, TaskError, ValueError, RuntimeError) as exc:
+            self.errors += 1
+            log.error("job %s/%d/%d failed: %s", job.run_id, job.batch, job.index, exc)
+            self._reply_error(job.run_id, job.batch, job.index, job.attempt, str(exc))
+            return
+        execution = None
+        if job.keep_execution:
+            ex = r.execution
+            execution = {"t": ex.t, "q_commanded": r.q_commanded, "q": ex.q, "qd": ex.qd, "qdd": ex.qdd, "torque": ex.torque}
+        result = Result(
+            run_id=job.run_id, batch=job.batch, index=job.index, attempt=job.attempt,
+            worker_id=self.worker_id, ok=True, per_step=r.cost.per_step, parts=r.cost.parts,
+            via_point_error=r.cost.via_point_error, tracking_error=r.tracking_error,
+            rollout_seconds=elapsed, execution=execution,
+        )
+        put(self.session, keys.result(job.run_id), encode(result))
+        self.served += 1
+
+    def _reply_error(self, run_id: str, batch: int, index: int, attempt: int, error: str) -> None:
+        msg = Result(run_id=run_id, batch=batch, index=index, attempt=attempt,
+                     worker_id=self.worker_id, ok=False, error=error)
+        put(self.session, keys.result(run_id), encode(msg))
+
+    def _task(self, digest: str) -> Task:
+        """The task of ``digest``: from the cache, or fetched once from its learner."""
+        task = self.tasks.get(digest)
+        if task is not None:
+            self.tasks.move_to_end(digest)
+            return task
+        blob = None
+        for reply in self.session.get(keys.task(digest), timeout=self.cfg.task_timeout):
+            if reply.ok is not None:
+                try:
+                    blob = decode(reply.ok.payload.to_bytes(), TaskBlob)
+                    break
+                except MessageError as exc:
+                    log.error("bad task reply for %s: %s", digest[:12], exc)
+        if blob is None:
+            raise TaskError(f"unknown task {digest[:12]}: no learner answered {keys.task(digest)}")
+        task = parse_task(blob.source, origin=f"task {digest[:12]}")
+        if task.digest() != digest:
+            raise TaskError(f"task fetched for {digest[:12]} has digest {task.digest()[:12]}")
+        self.tasks[digest] = task
+        while len(self.tasks) > 16:
+            self.tasks.popitem(last=False)
+        return task
+
+
+def serve(cfg: WorkerConfig, worker_id: str | None = None, stop: threading.Event | None = None) -> None:
+    """Serve roll-outs in this process until ``stop`` is set (or SIGINT/SIGTERM)."""
+    stop = stop or threading.Event()
+    _Worker(cfg, worker_id or new_worker_id(), stop).serve()
+
+
+def _child(cfg: WorkerConfig, parent_pid: int) -> None:
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s[%(process)d] %(levelname)s %(message)s")
+    stop = threading.Event()
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, lambda *_: stop.set())
+
+    def watch_parent() -> None:  # exit when orphaned: never leave workers behind
+        while not stop.wait(0.5):
+            if os.getppid() != parent_pid:
+                stop.set()
+
+    threading.Thread(target=watch_parent, daemon=True).start()
+    serve(cfg, stop=stop)
+
+
+def run(cfg: WorkerConfig) -> int:
+    """Run ``cfg.processes`` workers; returns when they have all stopped."""
+    stop = threading.Event()
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, lambda *_: stop.set())
+    if cfg.processes == 1:
+        serve(cfg, stop=stop)
+        return 0
+    ctx = multiprocessing.get_context("spawn")
+    children = [ctx.Process(target=_child, args=(cfg, os.getpid()), daemon=False) for _ in range(cfg.processes)]
+    for c in children:
+        c.start()
+    log.info("started %d worker processes: %s", len(children), ", ".join(str(c.pid) for c in children))
+    try:
+        while not stop.wait(0.5):
+            for i, c in enumerate(children):
+                if not c.is_alive():  # a crashed worker is replaced; its jobs are re-dispatched
+                    log.warning("worker process %s exited with %s; starting a new one", c.pid, c.exitcode)
+                    children[i] = ctx.Process(target=_child, args=(cfg, os.getpid()), daemon=False)
+                    children[i].start()
+    finally:
+        for c in children:
+            if c.is_alive():
+                c.terminate()
+        deadline = time.monotonic() + 5.0
+        for c in children:
+            c.join(max(0.1, deadline - time.monotonic()))
+            if c.is_alive():
+                c.kill()
+                c.join()
+    return 0

@@ -1,0 +1,390 @@
+"""Wire messages of the rollout service: typed, one encode and one decode, msgpack.
+
+Every message is a msgpack map with ``v`` (the schema version, :data:`SCHEMA_VERSION`)
+and ``type``; arrays travel as ``{"dtype": "<f8", "shape": [...], "data": <bytes>}``.
+Decoding checks everything a sender can get wrong (bytes that are not msgpack, a wrong
+version or type, a missing or mistyped field, an array of the wrong dtype or shape, NaN
+or inf where numbers must be finite, sizes over the limits) and raises
+:class:`MessageError` saying what was wrong and what was expected. No pickle anywhere.
+docs/protocol.md documents every field.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from dataclasses import dataclass, field, fields
+from typing import Any, ClassVar
+
+import msgpack
+import numpy as np
+
+__all__ = [
+    "SCHEMA_VERSION",
+    "LIMITS",
+    "MessageError",
+    "Credit",
+    "Job",
+    "Result",
+    "Status",
+    "TaskBlob",
+    "encode",
+    "decode",
+]
+
+SCHEMA_VERSION = 1
+
+
+@dataclass(frozen=True)
+class Limits:
+    """What a service accepts; larger messages are refused before they are decoded."""
+
+    max_message_bytes: int = 16 * 1024 * 1024
+    max_weights: int = 6 * 1000  # 1000 bases per joint
+    max_steps: int = 125 * 600  # 10 minutes at 125 Hz
+    max_task_bytes: int = 64 * 1024
+    max_string: int = 512
+
+
+LIMITS = Limits()
+
+_ID = re.compile(r"^[A-Za-z0-9_.\-]{1,128}$")
+_DIGEST = re.compile(r"^[0-9a-f]{64}$")
+
+
+class MessageError(ValueError):
+    """A message could not be decoded or is invalid; the text says why."""
+
+
+# ------------------------------------------------------------------- arrays
+def pack_array(a: np.ndarray) -> dict:
+    a = np.ascontiguousarray(a, dtype="<f8")
+    return {"dtype": "<f8", "shape": list(a.shape), "data": a.tobytes()}
+
+
+def unpack_array(obj: Any, name: str, ndim: int, max_elements: int, finite: bool = True) -> np.ndarray:
+    if not isinstance(obj, dict) or set(obj) != {"dtype", "shape", "data"}:
+        raise MessageError(f"field '{name}' must be an array map with dtype, shape and data")
+    if obj["dtype"] != "<f8":
+        raise MessageError(f"field '{name}' has dtype {obj['dtype']!r}, expected '<f8' (little-endian float64)")
+    shape = obj["shape"]
+    if (
+        not isinstance(shape, list)
+        or len(shape) != ndim
+        or not all(isinstance(s, int) and not isinstance(s, bool) and 0 <= s for s in shape)
+    ):
+        raise MessageError(f"field '{name}' has shape {shape!r}, expected {ndim} non-negative integers")
+    n = math.prod(shape)
+    if n > max_elements:
+        raise MessageError(f"field '{name}' has {n} elements, more than the limit of {max_elements}")
+    data = obj["data"]
+    if not isinstance(data, bytes) or len(data) != 8 * n:
+        got = len(data) if isinstance(data, bytes) else type(data).__name__
+        raise MessageError(f"field '{name}' has {got} data bytes, expected {8 * n} for shape {shape}")
+    a = np.frombuffer(data, dtype="<f8").reshape(shape).astype(float)
+    if finite and not np.all(np.isfinite(a)):
+        raise MessageError(f"field '{name}' contains NaN or inf, expected finite values")
+    return a
+
+
+# ---------------------------------------------------------------- validators
+def _get(d: dict, name: str) -> Any:
+    if name not in d:
+        raise MessageError(f"missing field '{name}'")
+    return d[name]
+
+
+def _int(d: dict, name: str, lo: int = 0, hi: int = 2**62) -> int:
+    v = _get(d, name)
+    if isinstance(v, bool) or not isinstance(v, int) or not lo <= v <= hi:
+        raise MessageError(f"field '{name}' is {v!r}, expected an integer in [{lo}, {hi}]")
+    return v
+
+
+def _float(d: dict, name: str, finite: bool = True) -> float:
+    v = _get(d, name)
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        raise MessageError(f"field '{name}' is {v!r}, expected a number")
+    if finite and not math.isfinite(v):
+        raise MessageError(f"field '{name}' is {v!r}, expected a finite number")
+    return float(v)
+
+
+def _str(d: dict, name: str, pattern: re.Pattern | None = None, max_len: int | None = None) -> str:
+    v = _get(d, name)
+    max_len = max_len or LIMITS.max_string
+    if not isinstance(v, str) or len(v) > max_len:
+        raise MessageError(f"field '{name}' must be a string of at most {max_len} characters")
+    if pattern is not None and not pattern.match(v):
+        raise MessageError(f"field '{name}' is {v[:80]!r}, expected to match {pattern.pattern}")
+    return v
+
+
+def _bool(d: dict, name: str) -> bool:
+    v = _get(d, name)
+    if not isinstance(v, bool):
+        raise MessageError(f"field '{name}' is {v!r}, expected true or false")
+    return v
+
+
+# ------------------------------------------------------------------ messages
+@dataclass(frozen=True)
+class Credit:
+    """Worker -> learners: I can take ``slots`` more roll-outs."""
+
+    TYPE: ClassVar[str] = "credit"
+    worker_id: str
+    slots: int = 1
+
+    def to_wire(self) -> dict:
+        return {"worker_id": self.worker_id, "slots": self.slots}
+
+    @classmethod
+    def from_wire(cls, d: dict) -> "Credit":
+        return cls(_str(d, "worker_id", _ID), _int(d, "slots", 0, 1024))
+
+
+@dataclass(frozen=True)
+class Job:
+    """Learner -> one worker: roll out ``weights`` of run ``run_id``.
+
+    ``batch`` numbers the learner's evaluations within the run, ``index`` the roll-out
+    within the batch, ``attempt`` its dispatch (0 first, +1 per re-dispatch).
+    """
+
+    TYPE: ClassVar[str] = "job"
+    run_id: str
+    batch: int
+    index: int
+    attempt: int
+    task_digest: str
+    weights: np.ndarray
+    keep_execution: bool = False
+
+    def to_wire(self) -> dict:
+        return {
+            "run_id": self.run_id,
+            "batch": self.batch,
+            "index": self.index,
+            "attempt": self.attempt,
+            "task_digest": self.task_digest,
+            "weights": pack_array(self.weights),
+            "keep_execution": self.keep_execution,
+        }
+
+    @classmethod
+    def from_wire(cls, d: dict) -> "Job":
+        return cls(
+            run_id=_str(d, "run_id", _ID),
+            batch=_int(d, "batch"),
+            index=_int(d, "index", 0, 1_000_000),
+            attempt=_int(d, "attempt", 0, 1_000_000),
+            task_digest=_str(d, "task_digest", _DIGEST),
+            weights=unpack_array(_get(d, "weights"), "weights", 1, LIMITS.max_weights),
+            keep_execution=_bool(d, "keep_execution"),
+        )
+
+
+EXECUTION_FIELDS = ("t", "q_commanded", "q", "qd", "qdd", "torque")
+
+
+@dataclass(frozen=True)
+class Result:
+    """Worker -> learner of ``run_id``: the outcome of one job.
+
+    ``ok`` false means the job could not be rolled out; ``error`` says why and the
+    arrays are empty.
+    """
+
+    TYPE: ClassVar[str] = "result"
+    run_id: str
+    batch: int
+    index: int
+    attempt: int
+    worker_id: str
+    ok: bool
+    error: str = ""
+    per_step: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    parts: dict = field(default_factory=dict)
+    via_point_error: np.ndarray = field(default_factory=lambda: np.zeros((0, 6)))
+    tracking_error: float = 0.0
+    rollout_seconds: float = 0.0
+    execution: dict | None = None
+
+    def to_wire(self) -> dict:
+        d = {
+            "run_id": self.run_id,
+            "batch": self.batch,
+            "index": self.index,
+            "attempt": self.attempt,
+            "worker_id": self.worker_id,
+            "ok": self.ok,
+            "error": self.error[: LIMITS.max_string],
+            "per_step": pack_array(self.per_step),
+            "parts": {k: float(v) for k, v in self.parts.items()},
+            "via_point_error": pack_array(self.via_point_error),
+            "tracking_error": float(self.tracking_error),
+            "rollout_seconds": float(self.rollout_seconds),
+            "execution": None
+            if self.execution is None
+            else {k: pack_array(self.execution[k]) for k in EXECUTION_FIELDS},
+        }
+        return d
+
+    @classmethod
+    def from_wire(cls, d: dict) -> "Result":
+        ok = _bool(d, "ok")
+        parts = _get(d, "parts")
+        if not isinstance(parts, dict) or len(parts) > 16:
+            raise MessageError("field 'parts' must be a map of at most 16 named costs")
+        clean_parts = {}
+        for k in parts:
+            if not isinstance(k, str) or len(k) > 64:
+                raise MessageError("field 'parts' has a key that is not a short string")
+            clean_parts[k] = _float(parts, k)
+        execution = _get(d, "execution")
+        if execution is not None:
+            if not isinstance(execution, dict) or set(execution) != set(EXECUTION_FIELDS):
+                raise MessageError(f"field 'execution' must be null or a map of {', '.join(EXECUTION_FIELDS)}")
+            execution = {
+                k: unpack_array(execution[k], f"execution.{k}", 1 if k == "t" else 2, LIMITS.max_steps * 6)
+                for k in EXECUTION_FIELDS
+            }
+        return cls(
+            run_id=_str(d, "run_id", _ID),
+            batch=_int(d, "batch"),
+            index=_int(d, "index", 0, 1_000_000),
+            attempt=_int(d, "attempt", 0, 1_000_000),
+            worker_id=_str(d, "worker_id", _ID),
+            ok=ok,
+            error=_str(d, "error"),
+            per_step=unpack_array(_get(d, "per_step"), "per_step", 1, LIMITS.max_steps),
+            parts=clean_parts,
+            via_point_error=unpack_array(_get(d, "via_point_error"), "via_point_error", 2, 6 * 1000),
+            tracking_error=_float(d, "tracking_error"),
+            rollout_seconds=_float(d, "rollout_seconds"),
+            execution=execution,
+        )
+
+
+@dataclass(frozen=True)
+class TaskBlob:
+    """Learner -> worker, as the reply to a task query: the task file's text."""
+
+    TYPE: ClassVar[str] = "task"
+    digest: str
+    source: str
+
+    def to_wire(self) -> dict:
+        return {"digest": self.digest, "source": self.source}
+
+    @classmethod
+    def from_wire(cls, d: dict) -> "TaskBlob":
+        return cls(_str(d, "digest", _DIGEST), _str(d, "source", max_len=LIMITS.max_task_bytes))
+
+
+STATUS_STATES = ("starting", "waiting_for_workers", "running", "finished", "failed")
+
+
+@dataclass(frozen=True)
+class Status:
+    """Learner -> anyone: the progress of one run."""
+
+    TYPE: ClassVar[str] = "status"
+    run_id: str
+    task: str
+    algorithm: str
+    seed: int
+    state: str
+    update: int
+    max_updates: int
+    cost: float
+    via_point_error: float
+    workers_alive: int
+    rollouts: int
+    rollouts_per_second: float
+    redispatched: int
+    duplicates: int
+    rejected: int
+    time: float
+    message: str = ""
+
+    def to_wire(self) -> dict:
+        return {f.name: getattr(self, f.name) for f in fields(self)}
+
+    @classmethod
+    def from_wire(cls, d: dict) -> "Status":
+        state = _str(d, "state")
+        if state not in STATUS_STATES:
+            raise MessageError(f"field 'state' is {state!r}, expected one of {', '.join(STATUS_STATES)}")
+        return cls(
+            run_id=_str(d, "run_id", _ID),
+            task=_str(d, "task"),
+            algorithm=_str(d, "algorithm"),
+            seed=_int(d, "seed"),
+            state=state,
+            update=_int(d, "update"),
+            max_updates=_int(d, "max_updates"),
+            cost=_float(d, "cost", finite=False),
+            via_point_error=_float(d, "via_point_error", finite=False),
+            workers_alive=_int(d, "workers_alive"),
+            rollouts=_int(d, "rollouts"),
+            rollouts_per_second=_float(d, "rollouts_per_second"),
+            redispatched=_int(d, "redispatched"),
+            duplicates=_int(d, "duplicates"),
+            rejected=_int(d, "rejected"),
+            time=_float(d, "time"),
+            message=_str(d, "message"),
+        )
+
+
+_TYPES = {cls.TYPE: cls for cls in (Credit, Job, Result, TaskBlob, Status)}
+
+
+def encode(msg) -> bytes:
+    """msgpack bytes of a message, with its schema version and type."""
+    body = msg.to_wire()
+    body["v"] = SCHEMA_VERSION
+    body["type"] = msg.TYPE
+    return msgpack.packb(body, use_bin_type=True)
+
+
+def decode(data: bytes, expected: type | tuple[type, ...] | None = None):
+    """Decode and validate a message; ``expected`` restricts the accepted types.
+
+    Raises
+    ------
+    MessageError
+        with a message that says what was wrong.
+    """
+    if not isinstance(data, (bytes, bytearray, memoryview)):
+        raise MessageError(f"payload is a {type(data).__name__}, expected bytes")
+    if len(data) > LIMITS.max_message_bytes:
+        raise MessageError(f"message of {len(data)} bytes exceeds the limit of {LIMITS.max_message_bytes}")
+    try:
+        obj = msgpack.unpackb(
+            bytes(data),
+            raw=False,
+            strict_map_key=True,
+            use_list=True,
+        )
+    except Exception as exc:  # msgpack raises several unrelated types
+        raise MessageError(f"payload is not valid msgpack ({type(exc).__name__}: {exc})") from None
+    if not isinstance(obj, dict):
+        raise MessageError(f"message is a msgpack {type(obj).__name__}, expected a map")
+    version = obj.get("v")
+    if version != SCHEMA_VERSION:
+        raise MessageError(f"schema version {version!r}, expected {SCHEMA_VERSION}")
+    kind = obj.get("type")
+    cls = _TYPES.get(kind) if isinstance(kind, str) else None
+    if cls is None:
+        raise MessageError(f"message type {kind!r}, expected one of {', '.join(_TYPES)}")
+    if expected is not None:
+        allowed = expected if isinstance(expected, tuple) else (expected,)
+        if cls not in allowed:
+            raise MessageError(f"message type {kind!r}, expected {', '.join(c.TYPE for c in allowed)}")
+    allowed_keys = {f.name for f in fields(cls)} | {"v", "type"}
+    unknown = sorted(k for k in obj if k not in allowed_keys)
+    if unknown:
+        raise MessageError(f"unknown field '{unknown[0]}' in a {kind} message")
+    return cls.from_wire(obj)

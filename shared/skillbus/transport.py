@@ -1,0 +1,212 @@
+"""Zenoh behind one module: the transport flags, sessions, key expressions, puts.
+
+Every service takes the same flags (``--mode``, ``--connect``, ``--listen``,
+``--config``, ``--no-multicast-scouting``) from :func:`add_transport_args`, as the
+zenoh-python examples do. Services connect to a router at tcp/127.0.0.1:7447 by
+default, with multicast scouting off (Docker and most clusters break it; explicit
+endpoints always work).
+
+Zenoh runs subscriber callbacks on its own threads: the callbacks made here only hand
+the sample's bytes to a ``queue.Queue``; nothing blocks in them and nothing calls Zenoh
+from them. Work and results are put with congestion control BLOCK: Zenoh's default,
+DROP, silently loses messages under load.
+
+Key expressions (all built here, nowhere else; docs/protocol.md):
+
+    skillbus/worker/<worker_id>        liveliness token of a live worker
+    skillbus/credit/<worker_id>        worker -> learners: free slots
+    skillbus/job/<worker_id>           learner -> worker: a roll-out to do
+    skillbus/result/<run_id>           worker -> learner: a roll-out's result
+    skillbus/task/<digest>             queryable (learner): the task file of a digest
+    skillbus/status/<run_id>           learner -> anyone: progress; also a queryable
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import queue
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import zenoh
+
+__all__ = [
+    "DEFAULT_ENDPOINT",
+    "TransportConfig",
+    "add_transport_args",
+    "transport_from_args",
+    "open_session",
+    "keys",
+    "put",
+    "subscribe_to_queue",
+    "subscribe_liveliness_to_queue",
+]
+
+DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+PREFIX = "skillbus"
+log = logging.getLogger("skillbus.transport")
+
+
+@dataclass(frozen=True)
+class TransportConfig:
+    """How a service joins the bus.
+
+    Attributes
+    ----------
+    mode : {"client", "peer", "router"}
+    connect, listen : tuple of str
+        Zenoh endpoints, e.g. ``tcp/10.0.0.5:7447``.
+    config_file : Path or None
+        A Zenoh JSON5 configuration; the flags above override its fields.
+    multicast_scouting : bool
+    """
+
+    mode: str = "client"
+    connect: tuple[str, ...] = (DEFAULT_ENDPOINT,)
+    listen: tuple[str, ...] = ()
+    config_file: Path | None = None
+    multicast_scouting: bool = False
+
+    def __post_init__(self) -> None:
+        if self.mode not in ("client", "peer", "router"):
+            raise ValueError(f"--mode is {self.mode!r}, expected client, peer or router")
+        for ep in (*self.connect, *self.listen):
+            if "/" not in ep:
+                raise ValueError(f"endpoint {ep!r} is malformed, expected PROTOCOL/ADDRESS:PORT like {DEFAULT_ENDPOINT}")
+        if self.config_file is not None and not Path(self.config_file).is_file():
+            raise ValueError(f"--config {self.config_file} does not exist")
+
+
+def add_transport_args(parser: argparse.ArgumentParser, mode: str = "client") -> None:
+    """The standard Zenoh flags of every skillbus service."""
+    g = parser.add_argument_group("transport (Zenoh)")
+    g.add_argument("--mode", choices=("client", "peer", "router"), default=mode, help=f"session mode (default {mode})")
+    g.add_argument(
+        "-e", "--connect", action="append", default=None, metavar="ENDPOINT",
+        help=f"endpoint to connect to, repeatable (default {DEFAULT_ENDPOINT} for clients)",
+    )
+    g.add_argument("-l", "--listen", action="append", default=None, metavar="ENDPOINT", help="endpoint to listen on, repeatable")
+    g.add_argument("-c", "--config", type=Path, default=None, metavar="FILE", help="Zenoh JSON5 config file")
+    g.add_argument(
+        "--no-multicast-scouting", dest="multicast_scouting", action="store_false", default=False,
+        help="disable multicast scouting (the default)",
+    )
+    g.add_argument("--multicast-scouting", dest="multicast_scouting", action="store_true", help="enable multicast scouting")
+
+
+def transport_from_args(args: argparse.Namespace) -> TransportConfig:
+    connect = args.connect
+    if connect is None:
+        connect = [] if args.mode == "router" or args.config else [DEFAULT_ENDPOINT]
+    return TransportConfig(
+        mode=args.mode,
+        connect=tuple(connect),
+        listen=tuple(args.listen or ()),
+        config_file=args.config,
+        multicast_scouting=args.multicast_scouting,
+    )
+
+
+def zenoh_config(cfg: TransportConfig) -> zenoh.Config:
+    conf = zenoh.Config.from_file(str(cfg.config_file)) if cfg.config_file else zenoh.Config()
+    conf.insert_json5("mode", json.dumps(cfg.mode))
+    if cfg.connect:
+        conf.insert_json5("connect/endpoints", json.dumps(list(cfg.connect)))
+    if cfg.listen:
+        conf.insert_json5("listen/endpoints", json.dumps(list(cfg.listen)))
+    conf.insert_json5("scouting/multicast/enabled", json.dumps(cfg.multicast_scouting))
+    return conf
+
+
+def open_session(cfg: TransportConfig) -> zenoh.Session:
+    """Open a Zenoh session; a clear error if the router cannot be reached."""
+    try:
+        return zenoh.open(zenoh_config(cfg))
+    except zenoh.ZError as exc:
+        where = ", ".join(cfg.connect or cfg.listen) or "(config file)"
+        raise RuntimeError(f"cannot open a Zenoh session ({cfg.mode}, {where}): {exc}") from exc
+
+
+class _Keys:
+    """Key expressions of the protocol."""
+
+    def worker(self, worker_id: str) -> str:
+        return f"{PREFIX}/worker/{worker_id}"
+
+    workers = f"{PREFIX}/worker/*"
+
+    def credit(self, worker_id: str) -> str:
+        return f"{PREFIX}/credit/{worker_id}"
+
+    credits = f"{PREFIX}/credit/*"
+
+    def job(self, worker_id: str) -> str:
+        return f"{PREFIX}/job/{worker_id}"
+
+    def result(self, run_id: str) -> str:
+        return f"{PREFIX}/result/{run_id}"
+
+    def task(self, digest: str) -> str:
+        return f"{PREFIX}/task/{digest}"
+
+    def status(self, run_id: str) -> str:
+        return f"{PREFIX}/status/{run_id}"
+
+    statuses = f"{PREFIX}/status/*"
+
+    @staticmethod
+    def last(key: str) -> str:
+        """The last chunk of a key expression (a worker or run id)."""
+        return str(key).rsplit("/", 1)[-1]
+
+
+keys = _Keys()
+
+
+def put(session: zenoh.Session, key: str, payload: bytes) -> None:
+    """Put with congestion control BLOCK: never silently dropped under load."""
+    session.put(key, payload, congestion_control=zenoh.CongestionControl.BLOCK)
+
+
+def subscribe_to_queue(session: zenoh.Session, key: str, inbox: queue.Queue, tag: str):
+    """Subscriber whose callback only enqueues ``(tag, key, payload bytes)``."""
+
+    def on_sample(sample: zenoh.Sample) -> None:
+        inbox.put_nowait((tag, str(sample.key_expr), sample.payload.to_bytes()))
+
+    return session.declare_subscriber(key, on_sample)
+
+
+def subscribe_liveliness_to_queue(session: zenoh.Session, key: str, inbox: queue.Queue, tag: str):
+    """Liveliness subscriber (with history): enqueues ``(tag, key, True|False)``, True = alive."""
+
+    def on_sample(sample: zenoh.Sample) -> None:
+        inbox.put_nowait((tag, str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT))
+
+    return session.liveliness().declare_subscriber(key, on_sample, history=True)
+
+
+def serve_queries(queryable, answer: Callable[[str], bytes | None], stop) -> None:
+    """Answer queries of a channel queryable in the calling thread until ``stop`` is set.
+
+    ``answer(key)`` returns the reply payload or None for no reply.
+    """
+    while not stop.is_set():
+        try:
+            query = queryable.try_recv()
+        except Exception:  # the queryable was undeclared
+            return
+        if query is None:
+            stop.wait(0.01)
+            continue
+        try:
+            payload = answer(str(query.key_expr))
+            if payload is not None:
+                query.reply(query.key_expr, payload)
+        except Exception as exc:  # a bad query must not end the service
+            log.error("failed to answer query %s: %s", query.key_expr, exc)
+        finally:
+            query.drop()
