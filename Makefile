@@ -21,7 +21,7 @@ install: $(STAMP)
 
 demo: $(STAMP)
 	$(BIN)/skillbus check tasks/paper_5_1.toml
-	$(BIN)/skillbus learn tasks/paper_5_1.toml --algorithm bayes-pi2 --seed 0
+	deploy/local/up.sh tasks/paper_5_1.toml --algorithm bayes-pi2 --seed 0
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q

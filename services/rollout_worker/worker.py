@@ -68,6 +68,7 @@ class WorkerConfig:
     processes: int = 1
     credit_interval: float = 0.5
     task_timeout: float = 5.0
+    log_level: str = "INFO"
 
     def __post_init__(self) -> None:
         if self.processes < 1:
@@ -85,7 +86,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def config_from_args(args: argparse.Namespace) -> WorkerConfig:
     return WorkerConfig(transport=transport_from_args(args), processes=args.processes,
-                        credit_interval=args.credit_interval)
+                        credit_interval=args.credit_interval, log_level=args.log_level.upper())
 
 
 def new_worker_id() -> str:
@@ -157,6 +158,7 @@ class _Worker:
             expected = 6 * task.promp.n_basis
             if job.weights.shape != (expected,):
                 raise MessageError(f"weights have shape {job.weights.shape}, expected ({expected},) for task {task.name}")
+            log.debug("start %s/%d/%d/%d", job.run_id, job.batch, job.index, job.attempt)
             started = time.perf_counter()
             r = rollout(task, job.weights, keep_execution=job.keep_execution)
             elapsed = time.perf_counter() - started
@@ -177,6 +179,7 @@ class _Worker:
         )
         put(self.session, keys.result(job.run_id), encode(result))
         self.served += 1
+        log.debug("done %s/%d/%d/%d in %.1f ms", job.run_id, job.batch, job.index, job.attempt, 1e3 * elapsed)
 
     def _reply_error(self, run_id: str, batch: int, index: int, attempt: int, error: str) -> None:
         msg = Result(run_id=run_id, batch=batch, index=index, attempt=attempt,
@@ -215,7 +218,9 @@ def serve(cfg: WorkerConfig, worker_id: str | None = None, stop: threading.Event
 
 
 def _child(cfg: WorkerConfig, parent_pid: int) -> None:
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s[%(process)d] %(levelname)s %(message)s")
+    from skillbus.cli import LOG_FORMAT
+
+    logging.basicConfig(level=cfg.log_level, format=LOG_FORMAT)
     stop = threading.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: stop.set())

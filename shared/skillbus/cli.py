@@ -14,7 +14,9 @@ import sys
 
 import numpy as np
 
-__all__ = ["main", "build_parser"]
+__all__ = ["main", "build_parser", "LOG_FORMAT"]
+
+LOG_FORMAT = "%(asctime)s %(name)s[%(process)d] %(levelname)s %(message)s"
 
 
 def _cmd_learn(args: argparse.Namespace) -> int:
@@ -89,6 +91,8 @@ def _cmd_status(args: argparse.Namespace) -> int:
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="skillbus", description="Fast robot skill learning on a UR5.")
+    parser.add_argument("--log-level", default="info", choices=("debug", "info", "warning", "error"),
+                        help="logging level of the services (default info)")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     from skillbus_learner.run import add_arguments as learn_arguments
@@ -127,7 +131,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s[%(process)d] %(levelname)s %(message)s")
+    logging.basicConfig(level=args.log_level.upper(), format=LOG_FORMAT)
     try:
         return args.func(args)
     except (ValueError, OSError, RuntimeError) as exc:

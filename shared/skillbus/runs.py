@@ -69,7 +69,11 @@ class RunWriter:
     path: Path
 
     def start(self, task_source: str, meta: dict[str, Any]) -> None:
-        self.path.mkdir(parents=True, exist_ok=False)
+        # The folder may exist already (deploy/local/up.sh puts the services' logs in
+        # it), but never holds another run.
+        self.path.mkdir(parents=True, exist_ok=True)
+        if (self.path / "run.json").exists():
+            raise FileExistsError(f"{self.path} already holds a run (run.json); choose another --out")
         _atomic_write(self.path / "task.toml", task_source.encode())
         self._meta = {"format": RUN_FORMAT, **meta, "status": "running"}
         _atomic_write(self.path / "run.json", json.dumps(self._meta, indent=2).encode())

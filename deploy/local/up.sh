@@ -1,0 +1,55 @@
+#!/usr/bin/env bash
+# Start the rollout service on this machine: a router, N workers and a learner.
+#
+#   deploy/local/up.sh [TASK] [learn options...]
+#   deploy/local/up.sh tasks/paper_5_1.toml --algorithm pi2 --seed 3
+#
+# Environment:
+#   SKILLBUS_ENDPOINT   router endpoint (default tcp/127.0.0.1:7447)
+#   SKILLBUS_WORKERS    worker processes (default: one per core)
+#   SKILLBUS_RUN        run folder (default runs/<task>_<time>)
+#
+# The services' logs go into the run folder (router.log, workers.log); the learner's
+# progress shows here. Ctrl-C, the learner finishing, or deploy/local/down.sh (from
+# another shell) stops everything started here: no process is left behind.
+set -euo pipefail
+cd "$(dirname "$0")/../.."
+root=$(pwd)
+skillbus=${SKILLBUS:-$root/.venv/bin/skillbus}
+[ -x "$skillbus" ] || skillbus=$(command -v skillbus) || { echo "up.sh: no skillbus command; run 'make install' first" >&2; exit 1; }
+
+task=${1:-tasks/paper_5_1.toml}
+[ $# -gt 0 ] && shift
+endpoint=${SKILLBUS_ENDPOINT:-tcp/127.0.0.1:7447}
+workers=${SKILLBUS_WORKERS:-$(nproc)}
+name=$(basename "$task" .toml)
+run=${SKILLBUS_RUN:-runs/${name}_$(date -u +%Y%m%d-%H%M%S)}
+state=$root/.skillbus
+mkdir -p "$run" "$state"
+pids=$state/local.pids
+: > "$pids"
+
+stop() {
+  trap - EXIT INT TERM
+  "$root/deploy/local/down.sh" >/dev/null 2>&1 || true
+}
+trap stop EXIT INT TERM
+
+# Each service in its own process group, so that down.sh stops it with its children.
+setsid "$skillbus" router --listen "$endpoint" > "$run/router.log" 2>&1 &
+echo $! >> "$pids"
+for _ in $(seq 100); do
+  grep -q listening "$run/router.log" 2>/dev/null && break
+  if ! kill -0 "$(head -1 "$pids")" 2>/dev/null; then
+    echo "up.sh: the router did not start (is $endpoint in use?):" >&2; cat "$run/router.log" >&2; exit 1
+  fi
+  sleep 0.1
+done
+echo "router on $endpoint (log $run/router.log)"
+
+setsid "$skillbus" worker -n "$workers" --connect "$endpoint" > "$run/workers.log" 2>&1 &
+echo $! >> "$pids"
+echo "$workers worker process(es) (log $run/workers.log)"
+
+echo "learner: $task -> $run"
+"$skillbus" learn "$task" --distributed --connect "$endpoint" --out "$run" "$@"

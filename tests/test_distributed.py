@@ -1,0 +1,256 @@
+"""The rollout service end to end: a real router, learner and workers as processes on
+127.0.0.1, talking Zenoh. Results must equal the in-process run bit for bit."""
+
+from __future__ import annotations
+
+import json
+import os
+import queue
+import signal
+import threading
+import time
+from pathlib import Path
+
+import msgpack
+import numpy as np
+import pytest
+
+from skillbus.messages import Job, Result, TaskBlob, decode, encode
+from skillbus.rollout import rollout
+from skillbus.runs import read_curve, read_run
+from skillbus.task import load_task
+from skillbus.transport import TransportConfig, keys, open_session, put, serve_queries, subscribe_to_queue
+from skillbus_learner.loop import learn, task_demos
+
+from .conftest import ROOT, wait_for
+
+TASK = ROOT / "tasks" / "paper_5_1.toml"
+pytestmark = pytest.mark.slow
+
+
+@pytest.fixture(scope="module")
+def task():
+    return load_task(TASK)
+
+
+_reference_cache: dict = {}
+
+
+def reference(task, algorithm: str, updates: int, seed: int = 0) -> np.ndarray:
+    """Final weights of the in-process run."""
+    key = (algorithm, updates, seed)
+    if key not in _reference_cache:
+        _reference_cache[key] = learn(task, algorithm, seed, demos=task_demos(task), max_updates=updates).weights
+    return _reference_cache[key]
+
+
+def finished_run(proc, out: Path, timeout: float):
+    proc.wait(timeout=timeout)
+    meta, arrays = read_run(out)
+    assert proc.returncode == 0, (out.parent / "learner.log").read_text()[-3000:]
+    assert meta["status"] == "finished"
+    return meta, arrays
+
+
+def updates_done(out: Path) -> int:
+    try:
+        return int(read_curve(out)["update"][-1])
+    except (OSError, IndexError, KeyError, ValueError):
+        return -1
+
+
+@pytest.mark.parametrize("n_workers", [1, 2])
+def test_distributed_run_is_bit_identical_to_in_process(services, task, tmp_path, n_workers):
+    services.router()
+    services.worker("workers", n=n_workers)
+    out = tmp_path / f"run{n_workers}"
+    proc, _ = services.learner(TASK, out, "--updates", "3", "--algorithm", "bayes-pi2", "--seed", "0")
+    meta, arrays = finished_run(proc, out, timeout=120)
+    assert np.array_equal(arrays["weights"], reference(task, "bayes-pi2", 3))
+    assert meta["rollouts"] == 30
+    assert meta["bus"]["redispatched"] == 0 and meta["bus"]["rejected"] == 0
+
+
+def _busy(log: Path) -> bool:
+    """The worker's last roll-out line is a start without its done."""
+    lines = [l for l in log.read_text().splitlines() if "skillbus.worker" in l and (" start " in l or " done " in l)]
+    return bool(lines) and " start " in lines[-1]
+
+
+def test_kill_9_of_workers_mid_update_loses_nothing(services, task, tmp_path):
+    services.router()
+    a, a_log = services.worker("a", log_level="debug")
+    b, b_log = services.worker("b", log_level="debug")
+    out = tmp_path / "run"
+    proc, _ = services.learner(TASK, out, "--updates", "8", "--algorithm", "pi2", "--seed", "2")
+    wait_for(lambda: updates_done(out) >= 1, 60, "the first update")
+    wait_for(lambda: _busy(a_log), 20, "worker a to be in a roll-out", interval=0.002)
+    os.kill(a.pid, signal.SIGKILL)
+    services.worker("c")
+    reached = updates_done(out)
+    wait_for(lambda: updates_done(out) >= reached + 2, 60, "two more updates")
+    wait_for(lambda: _busy(b_log), 20, "worker b to be in a roll-out", interval=0.002)
+    os.kill(b.pid, signal.SIGKILL)
+    meta, arrays = finished_run(proc, out, timeout=120)
+    assert np.array_equal(arrays["weights"], reference(task, "pi2", 8, seed=2))
+    assert meta["bus"]["redispatched"] >= 2
+    assert meta["rollouts"] == 80
+
+
+def test_worker_started_mid_run_receives_work(services, task, tmp_path):
+    services.router()
+    services.worker("first")
+    out = tmp_path / "run"
+    proc, _ = services.learner(TASK, out, "--updates", "6", "--algorithm", "bayes-pi2", "--seed", "1")
+    wait_for(lambda: updates_done(out) >= 1, 60, "the first update")
+    _, late_log = services.worker("late", log_level="debug")
+    meta, arrays = finished_run(proc, out, timeout=120)
+    served = late_log.read_text().count(" done ")
+    assert served > 0, "the worker started mid-run got no roll-out"
+    assert np.array_equal(arrays["weights"], reference(task, "bayes-pi2", 6, seed=1))
+
+
+def test_no_worker_alive_fails_clearly_after_the_configured_time(services, tmp_path):
+    services.router()
+    out = tmp_path / "run"
+    started = time.monotonic()
+    proc, log = services.learner(TASK, out, "--no-worker-timeout", "3")
+    proc.wait(timeout=60)
+    elapsed = time.monotonic() - started
+    text = log.read_text()
+    assert proc.returncode == 2
+    assert "no rollout worker alive; waiting up to 3 s" in text
+    assert "error: no rollout worker alive for 3 s" in text and "skillbus worker" in text
+    assert elapsed >= 3
+    assert json.loads((out / "run.json").read_text())["status"] == "failed"
+
+
+# ---------------------------------------------------------------- bad input
+class _Bus:
+    """A test client on the router: publishes by hand, collects what it subscribes to."""
+
+    def __init__(self, endpoint: str) -> None:
+        self.session = open_session(TransportConfig(connect=(endpoint,)))
+        self.inbox: queue.Queue = queue.Queue()
+        self.subs = []
+        self.stop = threading.Event()
+        self.threads = []
+
+    def subscribe(self, key: str):
+        self.subs.append(subscribe_to_queue(self.session, key, self.inbox, "sample"))
+
+    def serve_task(self, task) -> None:
+        q = self.session.declare_queryable(keys.task(task.digest()))
+        blob = encode(TaskBlob(task.digest(), task.source))
+        t = threading.Thread(target=serve_queries, args=(q, lambda key: blob, self.stop), daemon=True)
+        t.start()
+        self.threads.append((t, q))
+
+    def next(self, timeout: float = 10.0):
+        return self.inbox.get(timeout=timeout)
+
+    def close(self) -> None:
+        self.stop.set()
+        for t, q in self.threads:
+            t.join(2)
+            q.undeclare()
+        for s in self.subs:
+            s.undeclare()
+        self.session.close()
+
+
+def _worker_id(bus: _Bus) -> str:
+    ids = wait_for(lambda: [keys.last(str(r.ok.key_expr)) for r in bus.session.liveliness().get(keys.workers, timeout=2)
+                            if r.ok is not None], 10, "a worker token")
+    return ids[0]
+
+
+def test_worker_rejects_bad_jobs_and_serves_the_next_valid_one(services, task, tmp_path):
+    endpoint = services.router()
+    _, wlog = services.worker("w")
+    bus = _Bus(endpoint)
+    try:
+        wid = _worker_id(bus)
+        bus.subscribe(keys.result("test-run"))
+        bus.serve_task(task)
+        time.sleep(0.3)
+        weights = np.asarray(reference(task, "conditioning", 1))
+        good = Job("test-run", 1, 0, 0, task.digest(), weights)
+        wire = msgpack.unpackb(encode(good))
+
+        put(bus.session, keys.job(wid), b"\x00\xffnot msgpack at all")
+        put(bus.session, keys.job(wid), msgpack.packb({**wire, "v": 99}))
+        short = Job("test-run", 1, 1, 0, task.digest(), weights[:-6])
+        put(bus.session, keys.job(wid), encode(short))
+        bad_nan = dict(wire, index=2, weights={"dtype": "<f8", "shape": [186], "data": np.full(186, np.nan).tobytes()})
+        put(bus.session, keys.job(wid), msgpack.packb(bad_nan))
+        put(bus.session, keys.job(wid), encode(good))
+
+        replies = {}
+        while len(replies) < 4:
+            _, _, payload = bus.next(timeout=20)
+            r = decode(payload, Result)
+            replies[(r.index, r.ok)] = r
+        # The wrong version, the short weights and the NaN weights got error results ...
+        assert replies[(0, False)].error.startswith("job rejected: schema version 99")
+        assert "expected (186,)" in replies[(1, False)].error
+        assert "NaN or inf" in replies[(2, False)].error
+        # ... and the valid job after them was served, with the in-process result.
+        served = replies[(0, True)]
+        here = rollout(task, weights)
+        assert np.array_equal(served.per_step, here.cost.per_step)
+        text = wlog.read_text()
+        assert "rejected a job message: payload is not valid msgpack" in text
+    finally:
+        bus.close()
+
+
+def test_learner_rejects_bad_messages_and_ignores_late_and_duplicate_results(services, task, tmp_path):
+    endpoint = services.router()
+    services.worker("w")
+    out = tmp_path / "run"
+    run_id = out.name
+    bus = _Bus(endpoint)
+    bus.subscribe(keys.result(run_id))
+    time.sleep(0.3)
+    proc, log = services.learner(TASK, out, "--updates", "4", "--algorithm", "pi2", "--seed", "5")
+    duplicates = 0
+    try:
+        # Garbage on every key the learner listens to, while it runs.
+        wait_for(lambda: updates_done(out) >= 0, 60, "the learner to start")
+        put(bus.session, keys.result(run_id), b"garbage")
+        put(bus.session, keys.credit("intruder"), b"\x93\x01\x02")
+        put(bus.session, keys.credit("intruder"), msgpack.packb({"v": 1, "type": "credit", "worker_id": "other", "slots": 1}))
+        wrong_shape = Result(run_id, 1, 0, 0, "intruder", True, per_step=np.zeros(376))
+        wire = msgpack.unpackb(encode(wrong_shape))
+        wire["per_step"]["shape"] = [375]
+        put(bus.session, keys.result(run_id), msgpack.packb(wire))
+        put(bus.session, keys.result(run_id), msgpack.packb({**wire, "v": 0}))
+        # Every real result comes back a second time with its costs zeroed: duplicates
+        # (and, after the batch, late results) must not change anything.
+        deadline = time.monotonic() + 120
+        while proc.poll() is None and time.monotonic() < deadline:
+            try:
+                _, _, payload = bus.next(timeout=0.2)
+            except queue.Empty:
+                continue
+            try:
+                r = decode(payload, Result)
+            except Exception:
+                continue
+            if r.worker_id == "intruder":
+                continue
+            fake = Result(r.run_id, r.batch, r.index, r.attempt, "intruder", True,
+                          per_step=np.zeros_like(r.per_step), parts={k: 0.0 for k in r.parts},
+                          via_point_error=np.zeros_like(r.via_point_error))
+            put(bus.session, keys.result(run_id), encode(fake))
+            duplicates += 1
+    finally:
+        bus.close()
+    meta, arrays = finished_run(proc, out, timeout=60)
+    assert np.array_equal(arrays["weights"], reference(task, "pi2", 4, seed=5))
+    assert meta["bus"]["rejected"] >= 5
+    assert duplicates >= 30
+    assert meta["bus"]["duplicates"] >= duplicates - 2  # the last fakes may come after the run ended
+    text = log.read_text()
+    assert "rejected a result" in text and "rejected a credit" in text
