@@ -7,6 +7,8 @@ import json
 import os
 import queue
 import signal
+import subprocess
+import sys
 import threading
 import time
 from pathlib import Path
@@ -104,6 +106,13 @@ def test_worker_started_mid_run_receives_work(services, task, tmp_path):
     proc, _ = services.learner(TASK, out, "--updates", "6", "--algorithm", "bayes-pi2", "--seed", "1")
     wait_for(lambda: updates_done(out) >= 1, 60, "the first update")
     _, late_log = services.worker("late", log_level="debug")
+    status = subprocess.run(
+        [sys.executable, "-m", "skillbus.cli", "status", "--connect", services.endpoint],
+        capture_output=True, text=True, timeout=60,
+    )
+    assert status.returncode == 0, status.stderr
+    assert f"{out.name}: running, paper_5_1 bayes-pi2 seed 1" in status.stdout
+    assert "2 worker(s) alive" in status.stdout
     meta, arrays = finished_run(proc, out, timeout=120)
     served = late_log.read_text().count(" done ")
     assert served > 0, "the worker started mid-run got no roll-out"
@@ -140,9 +149,10 @@ class _Bus:
         self.subs.append(subscribe_to_queue(self.session, key, self.inbox, "sample"))
 
     def serve_task(self, task) -> None:
-        q = self.session.declare_queryable(keys.task(task.digest()))
+        key = keys.task(task.digest())
+        q = self.session.declare_queryable(key)
         blob = encode(TaskBlob(task.digest(), task.source))
-        t = threading.Thread(target=serve_queries, args=(q, lambda key: blob, self.stop), daemon=True)
+        t = threading.Thread(target=serve_queries, args=(q, key, lambda: blob, self.stop), daemon=True)
         t.start()
         self.threads.append((t, q))
 

@@ -128,25 +128,19 @@ class BusEvaluator:
             subscribe_to_queue(session, keys.credits, self.inbox, "credit"),
             subscribe_liveliness_to_queue(session, keys.workers, self.inbox, "alive"),
         ]
-        self._queryables = [
-            session.declare_queryable(keys.task(task.digest())),
-            session.declare_queryable(keys.status(run_id)),
+        served = [
+            (keys.task(task.digest()), lambda: self._task_blob),
+            (keys.status(run_id), lambda: encode(self.status)),
         ]
+        self._queryables = [session.declare_queryable(key) for key, _ in served]
         self._threads = [
-            threading.Thread(target=serve_queries, args=(q, self._answer, self._stop), daemon=True)
-            for q in self._queryables
+            threading.Thread(target=serve_queries, args=(q, key, answer, self._stop), daemon=True)
+            for q, (key, answer) in zip(self._queryables, served)
         ]
         for t in self._threads:
             t.start()
 
-    # --------------------------------------------------------------- queries
-    def _answer(self, key: str) -> bytes | None:
-        if key == keys.task(self.task.digest()):
-            return self._task_blob
-        if key == keys.status(self.run_id):
-            return encode(self.status)
-        return None
-
+    # ---------------------------------------------------------------- status
     def publish_status(self, **changes) -> None:
         elapsed = max(time.monotonic() - self._started, 1e-9)
         self.status = replace(

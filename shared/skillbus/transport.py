@@ -189,10 +189,12 @@ def subscribe_liveliness_to_queue(session: zenoh.Session, key: str, inbox: queue
     return session.liveliness().declare_subscriber(key, on_sample, history=True)
 
 
-def serve_queries(queryable, answer: Callable[[str], bytes | None], stop) -> None:
-    """Answer queries of a channel queryable in the calling thread until ``stop`` is set.
+def serve_queries(queryable, key: str, answer: Callable[[], bytes | None], stop) -> None:
+    """Answer the queries of a channel queryable declared on the concrete ``key``.
 
-    ``answer(key)`` returns the reply payload or None for no reply.
+    Runs in the calling thread until ``stop`` is set. Replies carry ``key`` itself (a
+    query may use wildcards, a reply must not); ``answer()`` gives the payload, or None
+    for no reply.
     """
     while not stop.is_set():
         try:
@@ -203,9 +205,9 @@ def serve_queries(queryable, answer: Callable[[str], bytes | None], stop) -> Non
             stop.wait(0.01)
             continue
         try:
-            payload = answer(str(query.key_expr))
+            payload = answer()
             if payload is not None:
-                query.reply(query.key_expr, payload)
+                query.reply(key, payload)
         except Exception as exc:  # a bad query must not end the service
             log.error("failed to answer query %s: %s", query.key_expr, exc)
         finally:
