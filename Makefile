@@ -21,7 +21,7 @@ install: $(STAMP)
 
 demo: $(STAMP)
 	$(BIN)/skillbus check tasks/paper_5_1.toml
-	deploy/local/up.sh tasks/paper_5_1.toml --algorithm bayes-pi2 --seed 0
+	SKILLBUS_SIMULATE_DEMOS=1 deploy/local/up.sh tasks/paper_5_1.toml --algorithm bayes-pi2 --seed 0
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q

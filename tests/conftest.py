@@ -45,11 +45,12 @@ class Services:
         self.procs: list[tuple[subprocess.Popen, Path]] = []
         self.endpoint: str | None = None
 
-    def start(self, *args: str, name: str, log_level: str = "info") -> tuple[subprocess.Popen, Path]:
+    def start(self, *args: str, name: str, log_level: str = "info", env: dict | None = None) -> tuple[subprocess.Popen, Path]:
         log = self.tmp_path / f"{name}.log"
         cmd = [sys.executable, "-m", "skillbus.cli", "--log-level", log_level, *args]
         proc = subprocess.Popen(
-            cmd, stdout=open(log, "wb"), stderr=subprocess.STDOUT, cwd=self.tmp_path, start_new_session=True
+            cmd, stdout=open(log, "wb"), stderr=subprocess.STDOUT, cwd=self.tmp_path, start_new_session=True,
+            env={**os.environ, **(env or {})},
         )
         self.procs.append((proc, log))
         return proc, log
@@ -64,6 +65,17 @@ class Services:
         proc, log = self.start("worker", "-n", str(n), "--connect", self.endpoint, name=name, log_level=log_level)
         wait_for(lambda: log.read_bytes().count(b"serving") >= n, 30, f"worker {name} to serve")
         return proc, log
+
+    def recorder(self, db: Path, name: str = "recorder", log_level: str = "info", env: dict | None = None):
+        proc, log = self.start("recorder", "--db", str(db), "--connect", self.endpoint, name=name,
+                               log_level=log_level, env=env)
+        wait_for(lambda: b"recorder serving" in log.read_bytes(), 30, f"{name} to serve")
+        return proc, log
+
+    def cli(self, *args: str, timeout: float = 120) -> subprocess.CompletedProcess:
+        """Run one `skillbus` command to completion against the router."""
+        return subprocess.run([sys.executable, "-m", "skillbus.cli", *args], capture_output=True, text=True,
+                              timeout=timeout, cwd=ROOT)
 
     def learner(self, task: Path, out: Path, *extra: str, name: str = "learner") -> tuple[subprocess.Popen, Path]:
         return self.start(

@@ -224,7 +224,7 @@ def test_learner_rejects_bad_messages_and_ignores_late_and_duplicate_results(ser
     bus.subscribe(keys.result(run_id))
     time.sleep(0.3)
     proc, log = services.learner(TASK, out, "--updates", "4", "--algorithm", "pi2", "--seed", "5")
-    duplicates = 0
+    duplicates = intruders = late = 0
     try:
         # Garbage on every key the learner listens to, while it runs.
         wait_for(lambda: updates_done(out) >= 0, 60, "the learner to start")
@@ -236,8 +236,12 @@ def test_learner_rejects_bad_messages_and_ignores_late_and_duplicate_results(ser
         wire["per_step"]["shape"] = [375]
         put(bus.session, keys.result(run_id), msgpack.packb(wire))
         put(bus.session, keys.result(run_id), msgpack.packb({**wire, "v": 0}))
-        # Every real result comes back a second time with its costs zeroed: duplicates
-        # (and, after the batch, late results) must not change anything.
+        # Every real result comes back: once as an exact copy (a duplicate, whatever
+        # arrives first), once with its costs zeroed from a worker that was not sent it
+        # (refused), and, once the next batch has started, zeroed in the real worker's
+        # name (a late result). None of them may change the learned weights.
+        seen: dict[int, list[Result]] = {}
+        ours: set[bytes] = set()
         deadline = time.monotonic() + 120
         while proc.poll() is None and time.monotonic() < deadline:
             try:
@@ -248,19 +252,30 @@ def test_learner_rejects_bad_messages_and_ignores_late_and_duplicate_results(ser
                 r = decode(payload, Result)
             except Exception:
                 continue
-            if r.worker_id == "intruder":
-                continue
-            fake = Result(r.run_id, r.batch, r.index, r.attempt, "intruder", True,
-                          per_step=np.zeros_like(r.per_step), parts={k: 0.0 for k in r.parts},
-                          via_point_error=np.zeros_like(r.via_point_error))
-            put(bus.session, keys.result(run_id), encode(fake))
+            if r.worker_id == "intruder" or payload in ours:
+                continue  # our own messages come back to us too
+            ours.add(payload)
+            put(bus.session, keys.result(run_id), payload)
             duplicates += 1
+            zeroed = dict(per_step=np.zeros_like(r.per_step), parts={k: 0.0 for k in r.parts},
+                          via_point_error=np.zeros_like(r.via_point_error))
+            put(bus.session, keys.result(run_id), encode(Result(r.run_id, r.batch, r.index, r.attempt, "intruder", True, **zeroed)))
+            intruders += 1
+            seen.setdefault(r.batch, []).append(r)
+            for old in seen.pop(r.batch - 1, []):
+                stale = encode(Result(old.run_id, old.batch, old.index, old.attempt, old.worker_id, True, **zeroed))
+                ours.add(stale)
+                put(bus.session, keys.result(run_id), stale)
+                late += 1
     finally:
         bus.close()
     meta, arrays = finished_run(proc, out, timeout=60)
     assert np.array_equal(arrays["weights"], reference(task, "pi2", 4, seed=5))
-    assert meta["bus"]["rejected"] >= 5
-    assert duplicates >= 30
-    assert meta["bus"]["duplicates"] >= duplicates - 2  # the last fakes may come after the run ended
+    assert duplicates >= 30 and late >= 30
+    # Every injected message is counted as rejected or as a duplicate (an intruder's
+    # result for a batch already done is a late one); the last copies may arrive after
+    # the run ended.
+    assert meta["bus"]["rejected"] >= 5 + intruders // 2
+    assert meta["bus"]["rejected"] + meta["bus"]["duplicates"] >= 5 + duplicates + intruders + late - 16
     text = log.read_text()
     assert "rejected a result" in text and "rejected a credit" in text

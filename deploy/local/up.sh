@@ -1,5 +1,6 @@
 #!/usr/bin/env bash
-# Start the rollout service on this machine: a router, N workers and a learner.
+# Start skillbus on this machine: a router, the demo recorder, N workers and a learner
+# that imitates the demonstrations the recorder holds for the task's skill.
 #
 #   deploy/local/up.sh [TASK] [learn options...]
 #   deploy/local/up.sh tasks/paper_5_1.toml --algorithm pi2 --seed 3
@@ -8,8 +9,11 @@
 #   SKILLBUS_ENDPOINT   router endpoint (default tcp/127.0.0.1:7447)
 #   SKILLBUS_WORKERS    worker processes (default: one per core)
 #   SKILLBUS_RUN        run folder (default runs/<task>_<time>)
+#   SKILLBUS_DB         demonstration database (default data/demos.sqlite)
+#   SKILLBUS_SIMULATE_DEMOS=1   first store the task's simulated demonstrations in a
+#                       fresh database inside the run folder (what `make demo` does)
 #
-# The services' logs go into the run folder (router.log, workers.log); the learner's
+# The services' logs go into the run folder (router.log, recorder.log, workers.log); the learner's
 # progress shows here. Ctrl-C, the learner finishing, or deploy/local/down.sh (from
 # another shell) stops everything started here: no process is left behind.
 set -euo pipefail
@@ -47,9 +51,22 @@ for _ in $(seq 100); do
 done
 echo "router on $endpoint (log $run/router.log)"
 
+db=${SKILLBUS_DB:-data/demos.sqlite}
+[ "${SKILLBUS_SIMULATE_DEMOS:-0}" = 1 ] && db=$run/demos.sqlite
+setsid "$skillbus" recorder --db "$db" --connect "$endpoint" > "$run/recorder.log" 2>&1 &
+echo $! >> "$pids"
+for _ in $(seq 100); do
+  grep -q "recorder serving" "$run/recorder.log" 2>/dev/null && break
+  sleep 0.1
+done
+echo "recorder on $db (log $run/recorder.log)"
+if [ "${SKILLBUS_SIMULATE_DEMOS:-0}" = 1 ]; then
+  "$skillbus" demos simulate --task "$task" --connect "$endpoint"
+fi
+
 setsid "$skillbus" worker -n "$workers" --connect "$endpoint" > "$run/workers.log" 2>&1 &
 echo $! >> "$pids"
 echo "$workers worker process(es) (log $run/workers.log)"
 
 echo "learner: $task -> $run"
-"$skillbus" learn "$task" --distributed --connect "$endpoint" --out "$run" "$@"
+"$skillbus" learn "$task" --distributed --demos recorder --connect "$endpoint" --out "$run" "$@"

@@ -8,6 +8,8 @@ faster worker takes more. Every roll-out is tracked by (run, batch, index, attem
 - a worker whose liveliness token disappears has its roll-outs sent again;
 - a roll-out whose deadline passes is sent again (the first result to arrive wins);
 - a result of another batch, or for a roll-out already done, is counted and ignored;
+- a result from a worker that was not sent that (index, attempt) is refused: the first
+  result of any attempt wins, but only from the worker it went to;
 - a result that does not decode or does not fit the batch is logged, counted and ignored;
 - with no live worker, the evaluator says so in the status and waits, up to
   ``no_worker_timeout``, then raises :class:`NoWorkersError`.
@@ -178,6 +180,7 @@ class BusEvaluator:
         errors = [0] * n
         todo: deque[int] = deque(range(n))
         in_flight: dict[tuple[int, int], tuple[str, float]] = {}  # (index, attempt) -> (worker, deadline)
+        self._assigned: dict[tuple[int, int], str] = {}  # every dispatch of this batch -> its worker
         waiting_since: float | None = None
         remaining = n
 
@@ -230,6 +233,7 @@ class BusEvaluator:
             put(self.session, keys.job(worker), encode(job))
             self.slots[worker] -= 1
             in_flight[(index, attempts[index])] = (worker, time.monotonic() + self.config.rollout_timeout)
+            self._assigned[(index, attempts[index])] = worker
 
     def _handle(self, event, results, attempts, errors, todo, in_flight, n) -> int:
         """Apply one inbox event; returns how many roll-outs it completed (0 or 1)."""
@@ -275,7 +279,12 @@ class BusEvaluator:
             self.rejected += 1
             log.error("rejected a result for run %s on %s", result.run_id, key)
             return 0
-        if result.batch != self.batch or result.index >= n or results[result.index] is not None:
+        if result.batch == self.batch and self._assigned.get((result.index, result.attempt)) != result.worker_id:
+            self.rejected += 1
+            log.error("rejected result %d/%d (attempt %d) from %s: that worker was not sent this roll-out",
+                      result.batch, result.index, result.attempt, result.worker_id)
+            return 0
+        if result.batch != self.batch or results[result.index] is not None:
             self.duplicates += 1
             log.info("ignored a late or duplicate result %d/%d (attempt %d) from %s",
                      result.batch, result.index, result.attempt, result.worker_id)

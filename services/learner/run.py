@@ -45,6 +45,7 @@ class LearnConfig:
     runs_root: Path = Path("runs")
     progress: bool = True
     distributed: bool = False
+    demos: str = "simulated"
     transport: TransportConfig = TransportConfig()
     bus: BusConfig = BusConfig()
 
@@ -55,6 +56,8 @@ class LearnConfig:
             raise ValueError(f"--updates is {self.updates}, expected at least 1")
         if self.seed < 0:
             raise ValueError(f"--seed is {self.seed}, expected a non-negative integer")
+        if self.demos not in ("simulated", "recorder"):
+            raise ValueError(f"--demos is {self.demos!r}, expected simulated or recorder")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -64,6 +67,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--updates", type=int, default=None, help="maximum number of updates (overrides the task)")
     parser.add_argument("--out", type=Path, default=None, help="run folder (default: runs/<task>_<algorithm>_s<seed>_<time>)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.add_argument("--demos", choices=("simulated", "recorder"), default="simulated",
+                        help="imitate the skill's simulated demos, or the demos the recorder stores for skill.name")
     g = parser.add_argument_group("distributed (roll-outs on `skillbus worker` processes over Zenoh)")
     g.add_argument("--distributed", action="store_true", help="run the roll-outs on the bus's workers")
     g.add_argument("--rollout-timeout", type=float, default=BusConfig.rollout_timeout,
@@ -82,6 +87,7 @@ def config_from_args(args: argparse.Namespace) -> LearnConfig:
         out=args.out,
         progress=not args.no_progress,
         distributed=args.distributed,
+        demos=args.demos,
         transport=transport_from_args(args),
         bus=BusConfig(rollout_timeout=args.rollout_timeout, no_worker_timeout=args.no_worker_timeout),
     )
@@ -140,36 +146,45 @@ def run(cfg: LearnConfig) -> Path:
             "started": _dt.datetime.now(_dt.timezone.utc).isoformat(),
             "host": platform.node(),
             "versions": _versions(),
+            "demos": cfg.demos,
         },
     )
-    session = evaluator = None
-    if cfg.distributed:
-        session = open_session(cfg.transport)
-        status = Status(
-            run_id=Path(out).name, task=task.name, algorithm=cfg.algorithm, seed=cfg.seed, state="starting",
-            update=0, max_updates=max_updates, cost=float("nan"), via_point_error=float("nan"), workers_alive=0,
-            rollouts=0, rollouts_per_second=0.0, redispatched=0, duplicates=0, rejected=0, time=0.0,
-        )
-        evaluator = BusEvaluator(session, Path(out).name, task, cfg.bus, status)
-    bar = None
-    if cfg.progress and cfg.algorithm != "conditioning":
-        from tqdm import tqdm
-
-        bar = tqdm(total=max_updates, desc=f"{task.name} {cfg.algorithm}", unit="update", file=sys.stderr)
-
-    def on_update(row: dict) -> None:
-        writer.add_update(row)
-        if evaluator is not None:
-            evaluator.publish_status(state="running", update=int(row["update"]), cost=row["cost"],
-                                     via_point_error=row["via_point_error"])
-        if bar is not None:
-            if row["update"] > 0:
-                bar.update(1)
-            bar.set_postfix_str(f"cost {row['cost']:.4g}  via-point error {row['via_point_error']:.2e} rad")
-
+    session = evaluator = bar = None
     try:
+        demos = None
+        if cfg.distributed or cfg.demos == "recorder":
+            session = open_session(cfg.transport)
+        if cfg.demos == "recorder":
+            from skillbus_recorder.client import fetch_skill_demos
+
+            demos = fetch_skill_demos(session, task.skill.name)
+            print(f"imitating {len(demos)} demonstration(s) of skill {task.skill.name} from the recorder",
+                  file=sys.stderr)
+        if cfg.distributed:
+            status = Status(
+                run_id=Path(out).name, task=task.name, algorithm=cfg.algorithm, seed=cfg.seed, state="starting",
+                update=0, max_updates=max_updates, cost=float("nan"), via_point_error=float("nan"),
+                workers_alive=0, rollouts=0, rollouts_per_second=0.0, redispatched=0, duplicates=0, rejected=0,
+                time=0.0,
+            )
+            evaluator = BusEvaluator(session, Path(out).name, task, cfg.bus, status)
+        if cfg.progress and cfg.algorithm != "conditioning":
+            from tqdm import tqdm
+
+            bar = tqdm(total=max_updates, desc=f"{task.name} {cfg.algorithm}", unit="update", file=sys.stderr)
+
+        def on_update(row: dict) -> None:
+            writer.add_update(row)
+            if evaluator is not None:
+                evaluator.publish_status(state="running", update=int(row["update"]), cost=row["cost"],
+                                         via_point_error=row["via_point_error"])
+            if bar is not None:
+                if row["update"] > 0:
+                    bar.update(1)
+                bar.set_postfix_str(f"cost {row['cost']:.4g}  via-point error {row['via_point_error']:.2e} rad")
+
         result = learn(task, cfg.algorithm, cfg.seed, evaluator=evaluator or InProcessEvaluator(),
-                       max_updates=cfg.updates, on_update=on_update)
+                       demos=demos, max_updates=cfg.updates, on_update=on_update)
         bus_stats = None
         if evaluator is not None:
             evaluator.publish_status(state="finished")

@@ -81,6 +81,18 @@ def _cmd_worker(args: argparse.Namespace) -> int:
     return run(config_from_args(args))
 
 
+def _cmd_recorder(args: argparse.Namespace) -> int:
+    from skillbus_recorder.recorder import config_from_args, run
+
+    return run(config_from_args(args))
+
+
+def _cmd_demos(args: argparse.Namespace) -> int:
+    from skillbus_recorder.client import run_command
+
+    return run_command(args)
+
+
 def _cmd_status(args: argparse.Namespace) -> int:
     from .status import collect_status, format_status
     from .transport import transport_from_args
@@ -121,6 +133,17 @@ def build_parser() -> argparse.ArgumentParser:
     learn_arguments(p)
     p.set_defaults(func=_cmd_learn, distributed=True)
 
+    from skillbus_recorder.client import add_arguments as demos_arguments
+    from skillbus_recorder.recorder import add_arguments as recorder_arguments
+
+    p = sub.add_parser("recorder", help="run the demonstration recorder (SQLite store on the bus)")
+    recorder_arguments(p)
+    p.set_defaults(func=_cmd_recorder)
+
+    p = sub.add_parser("demos", help="import, simulate, record, list, show, export, delete demonstrations")
+    demos_arguments(p)
+    p.set_defaults(func=_cmd_demos)
+
     p = sub.add_parser("status", help="print the live runs and workers on the bus")
     p.add_argument("--timeout", type=float, default=2.0, help="seconds to wait for answers")
     add_transport_args(p)
@@ -134,7 +157,7 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=args.log_level.upper(), format=LOG_FORMAT)
     try:
         return args.func(args)
-    except (ValueError, OSError, RuntimeError) as exc:
+    except (ValueError, OSError, RuntimeError) as exc:  # DemoError, TaskError, RecorderError among them
         print(f"skillbus {args.command}: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

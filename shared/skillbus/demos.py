@@ -21,7 +21,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .ur5 import SimConfig, UR5Sim
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:  # the simulator (PyBullet) is imported only to simulate
+    from .ur5 import UR5Sim
 
 __all__ = ["Demonstration", "simulate_demos", "DEMO_RATE"]
 
@@ -120,6 +123,8 @@ def simulate_demos(
     -------
     list of Demonstration, each sampled at 125 Hz, ``meta`` holding its index.
     """
+    from .ur5 import SimConfig, UR5Sim
+
     own = sim is None
     sim = sim or UR5Sim(SimConfig(control_rate=DEMO_RATE))
     if sim.config.control_rate != DEMO_RATE:

@@ -28,6 +28,12 @@ __all__ = [
     "Result",
     "Status",
     "TaskBlob",
+    "DemoItem",
+    "DemoUpload",
+    "DemoQuery",
+    "DemoReply",
+    "JointState",
+    "StreamStop",
     "encode",
     "decode",
 ]
@@ -44,6 +50,8 @@ class Limits:
     max_steps: int = 125 * 600  # 10 minutes at 125 Hz
     max_task_bytes: int = 64 * 1024
     max_string: int = 512
+    max_demo_samples: int = 600_001  # 20 minutes at 500 Hz, both ends included
+    max_demos_per_message: int = 1000
 
 
 LIMITS = Limits()
@@ -338,7 +346,193 @@ class Status:
         )
 
 
-_TYPES = {cls.TYPE: cls for cls in (Credit, Job, Result, TaskBlob, Status)}
+# ------------------------------------------------------------ demonstrations
+_UNITS = ("rad", "deg")
+_DEMO_FORMATS = ("ur_rtde", "csv", "json", "npz", "stream", "simulated")
+
+
+@dataclass(frozen=True)
+class DemoItem:
+    """One demonstration on the wire, samples as recorded (see skillbus.demo_io.RawDemo).
+
+    ``id`` and ``skill`` are filled by the recorder when it sends stored demos (0, "" on
+    upload); ``created`` is a UTC ISO time, ``warnings`` what validation reported.
+    """
+
+    source: str
+    fmt: str
+    units: str
+    t: np.ndarray
+    q: np.ndarray
+    meta_json: str = "{}"
+    id: int = 0
+    skill: str = ""
+    created: str = ""
+    warnings: tuple[str, ...] = ()
+
+    def to_wire(self) -> dict:
+        return {
+            "source": self.source, "fmt": self.fmt, "units": self.units,
+            "t": pack_array(self.t), "q": pack_array(self.q), "meta_json": self.meta_json,
+            "id": self.id, "skill": self.skill, "created": self.created, "warnings": list(self.warnings),
+        }
+
+    @classmethod
+    def from_wire(cls, d: Any) -> "DemoItem":
+        if not isinstance(d, dict):
+            raise MessageError("a demo item must be a map")
+        units = _str(d, "units")
+        if units not in _UNITS:
+            raise MessageError(f"field 'units' is {units!r}, expected rad or deg")
+        fmt = _str(d, "fmt")
+        if fmt not in _DEMO_FORMATS:
+            raise MessageError(f"field 'fmt' is {fmt!r}, expected one of {', '.join(_DEMO_FORMATS)}")
+        t = unpack_array(_get(d, "t"), "t", 1, LIMITS.max_demo_samples, finite=False)
+        q = unpack_array(_get(d, "q"), "q", 2, 6 * LIMITS.max_demo_samples, finite=False)
+        if q.shape != (t.shape[0], 6):
+            raise MessageError(f"field 'q' has shape {q.shape}, expected ({t.shape[0]}, 6) to match t")
+        warnings = _get(d, "warnings")
+        if not isinstance(warnings, list) or len(warnings) > 100 or not all(isinstance(w, str) for w in warnings):
+            raise MessageError("field 'warnings' must be a list of at most 100 strings")
+        return cls(
+            source=_str(d, "source"), fmt=fmt, units=units, t=t, q=q,
+            meta_json=_str(d, "meta_json", max_len=LIMITS.max_task_bytes),
+            id=_int(d, "id"), skill=_str(d, "skill"), created=_str(d, "created"),
+            warnings=tuple(w[: LIMITS.max_string] for w in warnings),
+        )
+
+
+def _items(d: dict, name: str = "demos") -> tuple[DemoItem, ...]:
+    items = _get(d, name)
+    if not isinstance(items, list) or len(items) > LIMITS.max_demos_per_message:
+        raise MessageError(f"field '{name}' must be a list of at most {LIMITS.max_demos_per_message} demos")
+    out = []
+    for i, item in enumerate(items):
+        try:
+            out.append(DemoItem.from_wire(item))
+        except MessageError as exc:
+            raise MessageError(f"{name}[{i}]: {exc}") from None
+    return tuple(out)
+
+
+_SKILL = re.compile(r"^[A-Za-z0-9_.\-]{1,64}$")
+
+
+@dataclass(frozen=True)
+class DemoUpload:
+    """Client -> recorder: store these demonstrations of ``skill``, all or none."""
+
+    TYPE: ClassVar[str] = "demo_upload"
+    skill: str
+    demos: tuple[DemoItem, ...]
+
+    def to_wire(self) -> dict:
+        return {"skill": self.skill, "demos": [d.to_wire() for d in self.demos]}
+
+    @classmethod
+    def from_wire(cls, d: dict) -> "DemoUpload":
+        return cls(_str(d, "skill", _SKILL), _items(d))
+
+
+@dataclass(frozen=True)
+class DemoQuery:
+    """Client -> recorder: which demos to list, get or delete (ids, or all of a skill)."""
+
+    TYPE: ClassVar[str] = "demo_query"
+    skill: str = ""
+    ids: tuple[int, ...] = ()
+
+    def to_wire(self) -> dict:
+        return {"skill": self.skill, "ids": list(self.ids)}
+
+    @classmethod
+    def from_wire(cls, d: dict) -> "DemoQuery":
+        skill = _str(d, "skill")
+        if skill and not _SKILL.match(skill):
+            raise MessageError(f"field 'skill' is {skill[:80]!r}, expected to match {_SKILL.pattern}")
+        ids = _get(d, "ids")
+        if not isinstance(ids, list) or len(ids) > 100_000 or not all(
+            isinstance(i, int) and not isinstance(i, bool) and i > 0 for i in ids
+        ):
+            raise MessageError("field 'ids' must be a list of positive integers")
+        return cls(skill, tuple(ids))
+
+
+@dataclass(frozen=True)
+class DemoReply:
+    """Recorder -> client: the outcome of an upload, list, get or delete.
+
+    ``ids`` are the demos stored or deleted; ``demos`` the demos asked for (for a list,
+    with empty samples); ``skills`` maps each skill to its number of demos.
+    """
+
+    TYPE: ClassVar[str] = "demo_reply"
+    ok: bool
+    error: str = ""
+    ids: tuple[int, ...] = ()
+    warnings: tuple[str, ...] = ()
+    demos: tuple[DemoItem, ...] = ()
+    skills: dict = field(default_factory=dict)
+
+    def to_wire(self) -> dict:
+        return {
+            "ok": self.ok, "error": self.error[: 4 * LIMITS.max_string], "ids": list(self.ids),
+            "warnings": [w[: LIMITS.max_string] for w in self.warnings[:1000]],
+            "demos": [d.to_wire() for d in self.demos], "skills": dict(self.skills),
+        }
+
+    @classmethod
+    def from_wire(cls, d: dict) -> "DemoReply":
+        ids = _get(d, "ids")
+        warnings = _get(d, "warnings")
+        skills = _get(d, "skills")
+        if not isinstance(ids, list) or not all(isinstance(i, int) for i in ids):
+            raise MessageError("field 'ids' must be a list of integers")
+        if not isinstance(warnings, list) or not all(isinstance(w, str) for w in warnings):
+            raise MessageError("field 'warnings' must be a list of strings")
+        if not isinstance(skills, dict) or not all(isinstance(k, str) and isinstance(v, int) for k, v in skills.items()):
+            raise MessageError("field 'skills' must map skill names to counts")
+        return cls(_bool(d, "ok"), _str(d, "error", max_len=4 * LIMITS.max_string), tuple(ids),
+                   tuple(warnings), _items(d), skills)
+
+
+@dataclass(frozen=True)
+class JointState:
+    """Robot bridge -> recorder CLI: one joint-state sample of a live stream."""
+
+    TYPE: ClassVar[str] = "joint_state"
+    t: float
+    q: tuple[float, ...]
+
+    def to_wire(self) -> dict:
+        return {"t": float(self.t), "q": [float(x) for x in self.q]}
+
+    @classmethod
+    def from_wire(cls, d: dict) -> "JointState":
+        q = _get(d, "q")
+        if not isinstance(q, list) or len(q) != 6:
+            raise MessageError(f"field 'q' must be a list of 6 joint positions, got {q!r}"[:200])
+        return cls(_float(d, "t"), tuple(_float({"q": x}, "q") for x in q))
+
+
+@dataclass(frozen=True)
+class StreamStop:
+    """Robot bridge -> recorder CLI: the demonstration on this key is over."""
+
+    TYPE: ClassVar[str] = "stream_stop"
+
+    def to_wire(self) -> dict:
+        return {}
+
+    @classmethod
+    def from_wire(cls, d: dict) -> "StreamStop":
+        return cls()
+
+
+_TYPES = {
+    cls.TYPE: cls
+    for cls in (Credit, Job, Result, TaskBlob, Status, DemoUpload, DemoQuery, DemoReply, JointState, StreamStop)
+}
 
 
 def encode(msg) -> bytes:

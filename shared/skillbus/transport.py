@@ -19,6 +19,8 @@ Key expressions (all built here, nowhere else; docs/protocol.md):
     skillbus/result/<run_id>           worker -> learner: a roll-out's result
     skillbus/task/<digest>             queryable (learner): the task file of a digest
     skillbus/status/<run_id>           learner -> anyone: progress; also a queryable
+    skillbus/demos/{add,list,get,delete}   queryables (recorder): the demonstration store
+    skillbus/demos/ingest              put (anyone -> recorder): store a demo upload
 """
 
 from __future__ import annotations
@@ -156,6 +158,12 @@ class _Keys:
         return f"{PREFIX}/status/{run_id}"
 
     statuses = f"{PREFIX}/status/*"
+
+    demos_add = f"{PREFIX}/demos/add"
+    demos_list = f"{PREFIX}/demos/list"
+    demos_get = f"{PREFIX}/demos/get"
+    demos_delete = f"{PREFIX}/demos/delete"
+    demos_ingest = f"{PREFIX}/demos/ingest"
 
     @staticmethod
     def last(key: str) -> str:

@@ -1,0 +1,241 @@
+"""`skillbus demos ...`: bring demonstrations to the recorder, list, show, export, delete.
+
+    skillbus demos import rec_01.csv rec_02.csv --skill pick
+    skillbus demos simulate --skill ur5_sweep -n 10 --seed 0
+    skillbus demos record --skill pick --from robot/ur5/joint_states
+    skillbus demos list
+    skillbus demos show 3
+    skillbus demos export 3 --out demo3.json
+    skillbus demos delete 3
+
+Every command talks to `skillbus recorder` over the bus (`--connect`), so it works from
+any machine. Files are read and checked here first (a bad file is reported before
+anything is sent) and checked again by the recorder, which stores an import all or
+nothing.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import queue
+import signal
+import threading
+import time
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+from skillbus.demo_io import FORMATS, DemoError, RawDemo, check_demo, read_demo_file, to_radians, write_demo_file
+from skillbus.demos import Demonstration, simulate_demos
+from skillbus.messages import DemoItem, DemoQuery, DemoReply, DemoUpload, JointState, MessageError, StreamStop, decode, encode
+from skillbus.task import load_task
+from skillbus.transport import add_transport_args, keys, open_session, subscribe_to_queue, transport_from_args
+
+from .recorder import raw_from_item
+
+__all__ = ["RecorderClient", "RecorderError", "add_arguments", "run_command", "fetch_skill_demos"]
+
+log = logging.getLogger("skillbus.demos")
+
+
+class RecorderError(RuntimeError):
+    """The recorder refused a request or did not answer."""
+
+
+def item_from_raw(raw: RawDemo) -> DemoItem:
+    meta = {k: v for k, v in raw.meta.items() if k != "lines"}
+    return DemoItem(source=raw.source, fmt=raw.fmt, units=raw.units, t=raw.t, q=raw.q,
+                    meta_json=json.dumps(meta, default=str))
+
+
+class RecorderClient:
+    """Requests to the recorder over a Zenoh session."""
+
+    def __init__(self, session, timeout: float = 30.0) -> None:
+        self.session = session
+        self.timeout = timeout
+
+    def _ask(self, key: str, msg) -> DemoReply:
+        for reply in self.session.get(key, payload=encode(msg), timeout=self.timeout):
+            if reply.ok is None:
+                continue
+            try:
+                answer = decode(reply.ok.payload.to_bytes(), DemoReply)
+            except MessageError as exc:
+                raise RecorderError(f"the recorder's reply on {key} is malformed: {exc}") from None
+            if not answer.ok:
+                raise RecorderError(answer.error)
+            return answer
+        raise RecorderError(f"no recorder answered on {key} within {self.timeout:.0f} s; start one with `skillbus recorder`")
+
+    def upload(self, skill: str, raws: Sequence[RawDemo]) -> DemoReply:
+        return self._ask(keys.demos_add, DemoUpload(skill, tuple(item_from_raw(r) for r in raws)))
+
+    def list(self, skill: str = "") -> DemoReply:
+        return self._ask(keys.demos_list, DemoQuery(skill=skill))
+
+    def get(self, ids: Sequence[int] = (), skill: str = "") -> list[DemoItem]:
+        return list(self._ask(keys.demos_get, DemoQuery(skill=skill, ids=tuple(ids))).demos)
+
+    def delete(self, ids: Sequence[int]) -> DemoReply:
+        return self._ask(keys.demos_delete, DemoQuery(ids=tuple(ids)))
+
+
+def fetch_skill_demos(session, skill: str) -> list[Demonstration]:
+    """The skill's demonstrations from the recorder, checked, in radians, time from 0."""
+    items = RecorderClient(session).get(skill=skill)
+    return [check_demo(raw_from_item(item)).demo for item in items]
+
+
+# ---------------------------------------------------------------------- CLI
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    sub = parser.add_subparsers(dest="demos_command", required=True, metavar="ACTION")
+
+    p = sub.add_parser("import", help="import demonstration files (UR RTDE CSV, CSV, JSON, NPZ)")
+    p.add_argument("files", nargs="+", type=Path)
+    p.add_argument("--skill", required=True)
+    p.add_argument("--units", choices=("rad", "deg"), default=None, help="units of generic CSV files without a '# units:' line")
+    p.add_argument("--format", choices=FORMATS, default="auto", dest="fmt")
+
+    p = sub.add_parser("simulate", help="simulated kinesthetic demonstrations on the UR5")
+    p.add_argument("--skill", default=None, help="skill name (default: the task's skill)")
+    p.add_argument("--task", type=Path, default=Path("tasks/paper_5_1.toml"), help="start, goal, duration from this task")
+    p.add_argument("-n", type=int, default=None, help="number of demos (default: the task's skill.n_demos)")
+    p.add_argument("--seed", type=int, default=None, help="seed (default: the task's skill.demo_seed)")
+
+    p = sub.add_parser("record", help="record one demonstration from a live joint-state stream")
+    p.add_argument("--skill", required=True)
+    p.add_argument("--from", dest="key", required=True, help="Zenoh key the robot bridge publishes joint states on")
+    p.add_argument("--max-seconds", type=float, default=600.0, help="stop after this long at the latest")
+
+    p = sub.add_parser("list", help="list skills and demonstrations")
+    p.add_argument("--skill", default="")
+
+    p = sub.add_parser("show", help="show one demonstration")
+    p.add_argument("id", type=int)
+
+    p = sub.add_parser("export", help="write one demonstration to a file")
+    p.add_argument("id", type=int)
+    p.add_argument("--out", type=Path, required=True)
+    p.add_argument("--format", choices=("json", "csv", "npz"), default=None, dest="fmt",
+                   help="default: from the file extension")
+
+    p = sub.add_parser("delete", help="delete demonstrations")
+    p.add_argument("ids", type=int, nargs="+")
+
+    for action in sub.choices.values():
+        add_transport_args(action)
+
+
+def _print_reply(reply: DemoReply, what: str) -> None:
+    print(f"stored {len(reply.ids)} {what}: ids {', '.join(map(str, reply.ids))}")
+    for w in reply.warnings:
+        print(f"warning: {w}")
+
+
+def _record_stream(session, key: str, max_seconds: float) -> tuple[RawDemo, list[str]]:
+    """Samples of ``key`` until a stop message, Ctrl-C or ``max_seconds``."""
+    inbox: queue.Queue = queue.Queue()
+    stop = threading.Event()
+    previous = signal.signal(signal.SIGINT, lambda *_: stop.set())
+    sub = subscribe_to_queue(session, key, inbox, "state")
+    t, q, notes = [], [], []
+    out_of_order = rejected = 0
+    started = time.monotonic()
+    print(f"recording {key}: Ctrl-C or a stop message ends the demonstration", flush=True)
+    try:
+        while not stop.is_set() and time.monotonic() - started < max_seconds:
+            try:
+                _, _, payload = inbox.get(timeout=0.05)
+            except queue.Empty:
+                continue
+            try:
+                msg = decode(payload, (JointState, StreamStop))
+            except MessageError as exc:
+                rejected += 1
+                log.error("rejected a sample on %s: %s", key, exc)
+                continue
+            if isinstance(msg, StreamStop):
+                break
+            if t and msg.t < t[-1]:
+                out_of_order += 1  # arrived late: dropped, the recording keeps time order
+                continue
+            t.append(msg.t)
+            q.append(msg.q)
+    finally:
+        sub.undeclare()
+        signal.signal(signal.SIGINT, previous)
+    if out_of_order:
+        notes.append(f"{out_of_order} sample(s) arrived out of order and were dropped")
+    if rejected:
+        notes.append(f"{rejected} malformed message(s) were rejected")
+    if not t:
+        raise DemoError(f"stream '{key}': no joint-state sample received")
+    raw = RawDemo(t=np.array(t), q=np.array(q), units="rad", source=key, fmt="stream",
+                  meta={"out_of_order": out_of_order, "rejected": rejected})
+    return raw, notes
+
+
+def run_command(args: argparse.Namespace) -> int:
+    cmd = args.demos_command
+    # Files are read and checked before any network traffic.
+    raws: list[RawDemo] = []
+    if cmd == "import":
+        for path in args.files:
+            raw = read_demo_file(path, units=args.units, fmt=args.fmt)
+            check_demo(raw)
+            raws.append(raw)
+    session = open_session(transport_from_args(args))
+    try:
+        client = RecorderClient(session)
+        if cmd == "import":
+            _print_reply(client.upload(args.skill, raws), f"demonstration(s) of skill {args.skill}")
+        elif cmd == "simulate":
+            task = load_task(args.task)
+            s = task.skill
+            n = args.n if args.n is not None else s.n_demos
+            seed = args.seed if args.seed is not None else s.demo_seed
+            skill = args.skill or s.name
+            demos = simulate_demos(s.start, s.goal, s.duration, n, np.random.default_rng(seed), variation=s.demo_variation)
+            raws = [RawDemo(t=d.t, q=d.q, units="rad", source=f"simulated-{seed}-{i:03d}", fmt="simulated",
+                            meta={"seed": seed, "index": i, "task": str(args.task)}) for i, d in enumerate(demos)]
+            _print_reply(client.upload(skill, raws), f"simulated demonstration(s) of skill {skill}")
+        elif cmd == "record":
+            raw, notes = _record_stream(session, args.key, args.max_seconds)
+            for note in notes:
+                print(f"warning: {note}")
+            check_demo(raw)
+            _print_reply(client.upload(args.skill, [raw]), f"recorded demonstration of skill {args.skill}")
+        elif cmd == "list":
+            reply = client.list(args.skill)
+            print(f"{len(reply.skills)} skill(s): " + ", ".join(f"{k} ({v})" for k, v in reply.skills.items()))
+            for d in reply.demos:
+                meta = json.loads(d.meta_json)
+                print(f"  {d.id:5d}  {d.skill:16s} {d.fmt:10s} {meta['n_samples']:7d} samples {meta['duration']:7.3f} s"
+                      f"  {d.source}  {d.created[:19]}" + (f"  ({len(d.warnings)} warning(s))" if d.warnings else ""))
+        elif cmd == "show":
+            (item,) = client.get(ids=[args.id])
+            raw = raw_from_item(item)
+            q = to_radians(raw)
+            print(f"demo {item.id} of skill {item.skill}: {raw.fmt} from {raw.source}, stored {item.created}")
+            print(f"  {raw.t.shape[0]} samples over {raw.t[-1] - raw.t[0]:.3f} s, units {raw.units}")
+            print(f"  start (rad) {np.array2string(q[0], precision=3)}")
+            print(f"  goal  (rad) {np.array2string(q[-1], precision=3)}")
+            for w in item.warnings:
+                print(f"  warning: {w}")
+        elif cmd == "export":
+            (item,) = client.get(ids=[args.id])
+            fmt = args.fmt or args.out.suffix.lstrip(".")
+            if fmt not in ("json", "csv", "npz"):
+                raise DemoError(f"cannot tell the export format from '{args.out}'; use --format json, csv or npz")
+            write_demo_file(raw_from_item(item), args.out, fmt)
+            print(f"wrote demo {item.id} to {args.out}")
+        elif cmd == "delete":
+            reply = client.delete(args.ids)
+            print(f"deleted {len(reply.ids)} demonstration(s): {', '.join(map(str, reply.ids))}")
+    finally:
+        session.close()
+    return 0

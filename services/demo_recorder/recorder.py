@@ -1,0 +1,166 @@
+"""`skillbus recorder`: the demonstration store as a service on the bus.
+
+    skillbus recorder                               # data/demos.sqlite, router on this machine
+    skillbus recorder --db /srv/skillbus/demos.sqlite --connect tcp/10.0.0.5:7447
+
+It answers queries on skillbus/demos/{add,list,get,delete} and stores the uploads put on
+skillbus/demos/ingest. Every upload is validated (skillbus.demo_io.check_demo) before
+anything is stored, and stored in one transaction: all of its demonstrations or none.
+SQLite is used from the service's main thread only; Zenoh's threads only enqueue.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import queue
+import signal
+import threading
+from dataclasses import dataclass
+from pathlib import Path
+
+from skillbus.demo_io import DemoError, RawDemo, check_demo, compare_to_skill, to_radians
+from skillbus.demos import Demonstration
+from skillbus.demo_store import DemoStore, StoreError, StoredDemo
+from skillbus.messages import DemoItem, DemoQuery, DemoReply, DemoUpload, MessageError, decode, encode
+from skillbus.transport import TransportConfig, add_transport_args, keys, open_session, subscribe_to_queue, transport_from_args
+
+__all__ = ["RecorderConfig", "add_arguments", "config_from_args", "run", "item_from_stored", "raw_from_item"]
+
+log = logging.getLogger("skillbus.recorder")
+DEFAULT_DB = Path("data/demos.sqlite")
+
+
+@dataclass(frozen=True)
+class RecorderConfig:
+    transport: TransportConfig
+    db: Path = DEFAULT_DB
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--db", type=Path, default=DEFAULT_DB, help=f"SQLite file (default {DEFAULT_DB})")
+    add_transport_args(parser)
+
+
+def config_from_args(args: argparse.Namespace) -> RecorderConfig:
+    return RecorderConfig(transport=transport_from_args(args), db=args.db)
+
+
+def raw_from_item(item: DemoItem) -> RawDemo:
+    try:
+        meta = json.loads(item.meta_json)
+    except ValueError as exc:
+        raise DemoError(f"demo '{item.source}': meta_json is not JSON ({exc})") from None
+    if not isinstance(meta, dict):
+        raise DemoError(f"demo '{item.source}': meta_json must be a JSON object")
+    return RawDemo(t=item.t, q=item.q, units=item.units, source=item.source, fmt=item.fmt, meta=meta)
+
+
+def item_from_stored(d: StoredDemo, with_samples: bool = True) -> DemoItem:
+    raw = d.raw
+    return DemoItem(source=raw.source, fmt=raw.fmt, units=raw.units, t=raw.t, q=raw.q,
+                    meta_json=json.dumps(raw.meta, default=str), id=d.id, skill=d.skill,
+                    created=d.created, warnings=d.warnings)
+
+
+class _Recorder:
+    def __init__(self, store: DemoStore) -> None:
+        self.store = store
+
+    def upload(self, msg: DemoUpload) -> DemoReply:
+        if not msg.demos:
+            return DemoReply(ok=False, error="the upload holds no demonstration")
+        raws, warnings = [], []
+        # The skill's stored demos in radians, for the start/goal comparison only: they
+        # were checked when they were stored and are not judged again.
+        others = [Demonstration(t=d.raw.t - d.raw.t[0], q=to_radians(d.raw))
+                  for d in self.store.list(msg.skill, with_samples=True)]
+        for item in msg.demos:
+            raw = raw_from_item(item)
+            checked = check_demo(raw)  # DemoError: the whole upload is refused
+            warn = list(checked.warnings) + compare_to_skill(checked.demo, others)
+            raws.append(raw)
+            warnings.append(warn)
+            others.append(checked.demo)
+        log.debug("storing %d demonstration(s) of skill %s", len(raws), msg.skill)
+        ids = self.store.add(msg.skill, raws, warnings)
+        log.info("stored %d demonstration(s) of skill %s: ids %s", len(ids), msg.skill, ids)
+        flat = [f"{r.source}: {w}" for r, ws in zip(raws, warnings) for w in ws]
+        return DemoReply(ok=True, ids=tuple(ids), warnings=tuple(flat))
+
+    def answer(self, key: str, payload: bytes | None) -> DemoReply:
+        try:
+            if key == keys.demos_add:
+                return self.upload(decode(payload or b"", DemoUpload))
+            query = decode(payload, DemoQuery) if payload else DemoQuery()
+            if key == keys.demos_list:
+                items = tuple(item_from_stored(d) for d in self.store.list(query.skill))
+                return DemoReply(ok=True, demos=items, skills=self.store.skills())
+            if key == keys.demos_get:
+                found = self.store.get(query.ids) if query.ids else self.store.list(query.skill, with_samples=True)
+                if not found:
+                    return DemoReply(ok=False, error=f"no demonstrations of skill '{query.skill}'" if query.skill
+                                     else "no demonstrations stored")
+                return DemoReply(ok=True, demos=tuple(item_from_stored(d) for d in found))
+            if key == keys.demos_delete:
+                if not query.ids:
+                    return DemoReply(ok=False, error="delete needs the ids of the demonstrations to delete")
+                deleted = self.store.delete(query.ids)
+                missing = [i for i in query.ids if i not in deleted]
+                if missing:
+                    return DemoReply(ok=False, ids=tuple(deleted), error=f"no demonstration with id {missing[0]}")
+                return DemoReply(ok=True, ids=tuple(deleted))
+            return DemoReply(ok=False, error=f"unknown recorder key {key}")
+        except (MessageError, DemoError, StoreError) as exc:
+            log.error("refused a request on %s: %s", key, exc)
+            return DemoReply(ok=False, error=str(exc))
+
+
+def run(cfg: RecorderConfig, stop: threading.Event | None = None) -> int:
+    stop = stop or threading.Event()
+    if threading.current_thread() is threading.main_thread():
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            signal.signal(sig, lambda *_: stop.set())
+    store = DemoStore(cfg.db)
+    session = open_session(cfg.transport)
+    recorder = _Recorder(store)
+    inbox: queue.Queue = queue.Queue()
+    try:
+        queryables = [(k, session.declare_queryable(k)) for k in
+                      (keys.demos_add, keys.demos_list, keys.demos_get, keys.demos_delete)]
+        ingest = subscribe_to_queue(session, keys.demos_ingest, inbox, "ingest")
+        log.info("recorder serving %s (%d demonstrations, schema %d)", cfg.db, store.count(), store.schema_version)
+        print(f"skillbus recorder serving {cfg.db}", flush=True)
+        while not stop.is_set():
+            busy = False
+            for key, q in queryables:
+                query = q.try_recv()
+                if query is None:
+                    continue
+                busy = True
+                try:
+                    payload = query.payload.to_bytes() if query.payload is not None else None
+                    query.reply(key, encode(recorder.answer(key, payload)))
+                except Exception as exc:  # one bad request must not end the service
+                    log.error("failed to answer %s: %s", key, exc)
+                finally:
+                    query.drop()
+            try:
+                _, _, data = inbox.get_nowait()
+                busy = True
+                reply = recorder.answer(keys.demos_add, data)
+                if not reply.ok:
+                    log.error("refused an upload on %s: %s", keys.demos_ingest, reply.error)
+            except queue.Empty:
+                pass
+            if not busy:
+                stop.wait(0.005)
+        ingest.undeclare()
+        for _, q in queryables:
+            q.undeclare()
+    finally:
+        session.close()
+        store.close()
+        log.info("recorder stopped")
+    return 0

@@ -1,0 +1,74 @@
+"""The UR5 model without a simulator: joint names, limits and the URDF's location.
+
+Importing this module does not import PyBullet (skillbus.ur5 does), so file parsers and
+validators can know the robot without loading a physics engine.
+"""
+
+from __future__ import annotations
+
+import functools
+import importlib.metadata
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ["JOINT_NAMES", "FLANGE_LINK", "urdf_path", "package_share", "joint_limits"]
+
+#: The six revolute joints, in the order of every joint vector in skillbus.
+JOINT_NAMES = (
+    "shoulder_pan_joint",
+    "shoulder_lift_joint",
+    "elbow_joint",
+    "wrist_1_joint",
+    "wrist_2_joint",
+    "wrist_3_joint",
+)
+#: Link whose frame is the tool flange (ROS-Industrial convention).
+FLANGE_LINK = "tool0"
+
+_URDF_IN_PACKAGE = "cmeel.prefix/share/example-robot-data/robots/ur_description/urdf/ur5_robot.urdf"
+_SHARE_IN_PACKAGE = "cmeel.prefix/share"
+
+
+def urdf_path() -> Path:
+    """Path of ur5_robot.urdf inside the installed example-robot-data package."""
+    try:
+        dist = importlib.metadata.distribution("example-robot-data")
+    except importlib.metadata.PackageNotFoundError as exc:
+        raise RuntimeError(
+            "the package example-robot-data is not installed; it provides the UR5 model "
+            "(pip install example-robot-data)"
+        ) from exc
+    path = Path(dist.locate_file(_URDF_IN_PACKAGE))
+    if not path.is_file():
+        raise RuntimeError(f"example-robot-data has no UR5 model at {path}")
+    return path
+
+
+def package_share() -> Path:
+    """Folder that ``package://`` URIs of example-robot-data resolve against."""
+    return urdf_path().parents[4]
+
+
+@functools.lru_cache(maxsize=1)
+def joint_limits() -> dict[str, np.ndarray]:
+    """Position, velocity and effort limits of the six joints from the URDF.
+
+    Returns
+    -------
+    dict with 'lower', 'upper' (rad), 'velocity' (rad/s), 'effort' (Nm), each shape (6,).
+    """
+    import xml.etree.ElementTree as ET
+
+    root = ET.parse(urdf_path()).getroot()
+    found = {}
+    for joint in root.findall("joint"):
+        name = joint.get("name")
+        if name in JOINT_NAMES:
+            lim = joint.find("limit")
+            found[name] = [float(lim.get(k)) for k in ("lower", "upper", "velocity", "effort")]
+    missing = [n for n in JOINT_NAMES if n not in found]
+    if missing:
+        raise RuntimeError(f"the UR5 URDF lacks the joints {missing}")
+    arr = np.array([found[n] for n in JOINT_NAMES])
+    return {"lower": arr[:, 0], "upper": arr[:, 1], "velocity": arr[:, 2], "effort": arr[:, 3]}
