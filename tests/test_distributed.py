@@ -84,7 +84,7 @@ def test_kill_9_of_workers_mid_update_loses_nothing(services, task, tmp_path):
     a, a_log = services.worker("a", log_level="debug")
     b, b_log = services.worker("b", log_level="debug")
     out = tmp_path / "run"
-    proc, _ = services.learner(TASK, out, "--updates", "8", "--algorithm", "pi2", "--seed", "2")
+    proc, learner_log = services.learner(TASK, out, "--updates", "8", "--algorithm", "pi2", "--seed", "2")
     wait_for(lambda: updates_done(out) >= 1, 60, "the first update")
     wait_for(lambda: _busy(a_log), 20, "worker a to be in a roll-out", interval=0.002)
     os.kill(a.pid, signal.SIGKILL)
@@ -95,8 +95,12 @@ def test_kill_9_of_workers_mid_update_loses_nothing(services, task, tmp_path):
     os.kill(b.pid, signal.SIGKILL)
     meta, arrays = finished_run(proc, out, timeout=120)
     assert np.array_equal(arrays["weights"], reference(task, "pi2", 8, seed=2))
-    assert meta["bus"]["redispatched"] >= 2
     assert meta["rollouts"] == 80
+    # Each kill hit a worker in a roll-out (unless, on a loaded machine, the roll-out's
+    # result left between our look at its log and the kill): every re-dispatch is
+    # counted in the status, one per roll-out the learner saw lost.
+    lost = learner_log.read_text().count("is gone; sending roll-out")
+    assert meta["bus"]["redispatched"] == lost >= 1
 
 
 def test_worker_started_mid_run_receives_work(services, task, tmp_path):

@@ -105,7 +105,8 @@ def learn(
     evaluator: Evaluator | None = None,
     demos: Sequence[Demonstration] | None = None,
     max_updates: int | None = None,
-    on_update: Callable[[dict], None] | None = None,
+    on_update: Callable[[dict, RolloutResult, np.ndarray], None] | None = None,
+    keep_mean_execution: bool = False,
 ) -> LearnResult:
     """Learn the task: imitation, then PI2, Bayesian-PI2 or one-shot conditioning.
 
@@ -122,7 +123,12 @@ def learn(
     max_updates : int, optional
         Overrides ``task.learner.max_updates``.
     on_update : callable, optional
-        Called with each curve row as soon as it is known.
+        ``on_update(row, mean_result, batch)`` after every evaluation of the noise-free
+        policy: its curve row, its roll-out, and the weights of the batch that led to it
+        (shape (K, n_weights); (0, n_weights) for the imitation row).
+    keep_mean_execution : bool
+        Return the executed trajectory of every noise-free roll-out (for live views);
+        it changes no result.
     """
     evaluator = evaluator or InProcessEvaluator()
     params = task.learner
@@ -136,10 +142,11 @@ def learn(
     learner = make_learner(
         algorithm, promp, task.via_points, task.time_grid(), params, np.random.default_rng(seed)
     )
-    mean_result = evaluator.evaluate(task, learner.weights[None, :])[0]
+    keep = keep_mean_execution
+    mean_result = evaluator.evaluate(task, learner.weights[None, :], keep_execution=keep)[0]
     curve = [_row(0, 0, learner.sigma, mean_result, time.perf_counter() - started)]
     if on_update:
-        on_update(curve[-1])
+        on_update(curve[-1], mean_result, np.empty((0, learner.weights.shape[0])))
 
     rollouts = 0
     stop_reason = "max_updates"
@@ -154,10 +161,10 @@ def learn(
         sigma_used = learner.sigma
         weights = learner.tell(costs)
         # 5. Evaluate the noise-free policy: the learning curve.
-        mean_result = evaluator.evaluate(task, weights[None, :])[0]
+        mean_result = evaluator.evaluate(task, weights[None, :], keep_execution=keep)[0]
         curve.append(_row(learner.n_updates, rollouts, sigma_used, mean_result, time.perf_counter() - started))
         if on_update:
-            on_update(curve[-1])
+            on_update(curve[-1], mean_result, batch)
         # 6. Stop when the cost no longer changes (Algorithm 1, line 7), for stop_window
         #    updates in a row.
         tol, window = params.stop_rel_change, params.stop_window

@@ -46,6 +46,10 @@ class LearnConfig:
     progress: bool = True
     distributed: bool = False
     demos: str = "simulated"
+    rerun: bool = True
+    rerun_connect: str | None = None
+    rerun_spawn: bool = False
+    rerun_serve: bool = False
     transport: TransportConfig = TransportConfig()
     bus: BusConfig = BusConfig()
 
@@ -69,6 +73,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     parser.add_argument("--demos", choices=("simulated", "recorder"), default="simulated",
                         help="imitate the skill's simulated demos, or the demos the recorder stores for skill.name")
+    v = parser.add_argument_group("Rerun (default: the recording is saved as <run>/recording.rrd)")
+    v.add_argument("--rerun-connect", metavar="URL", default=None,
+                   help="stream to a running viewer, e.g. rerun+http://127.0.0.1:9876/proxy")
+    v.add_argument("--rerun-spawn", action="store_true", help="start a native viewer and stream to it")
+    v.add_argument("--rerun-serve", action="store_true", help="serve the web viewer")
+    v.add_argument("--no-rerun", action="store_true", help="log nothing to Rerun (no recording.rrd)")
     g = parser.add_argument_group("distributed (roll-outs on `skillbus worker` processes over Zenoh)")
     g.add_argument("--distributed", action="store_true", help="run the roll-outs on the bus's workers")
     g.add_argument("--rollout-timeout", type=float, default=BusConfig.rollout_timeout,
@@ -88,6 +98,10 @@ def config_from_args(args: argparse.Namespace) -> LearnConfig:
         progress=not args.no_progress,
         distributed=args.distributed,
         demos=args.demos,
+        rerun=not args.no_rerun,
+        rerun_connect=args.rerun_connect,
+        rerun_spawn=args.rerun_spawn,
+        rerun_serve=args.rerun_serve,
         transport=transport_from_args(args),
         bus=BusConfig(rollout_timeout=args.rollout_timeout, no_worker_timeout=args.no_worker_timeout),
     )
@@ -101,6 +115,43 @@ def _versions() -> dict[str, str]:
         except Exception:  # a missing distribution is reported, not fatal
             out[pkg] = "unknown"
     return out
+
+
+class _RunViz:
+    """The learner's Rerun logging: everything it needs beyond the curve row."""
+
+    def __init__(self, cfg: LearnConfig, task: Task, out: Path, demos) -> None:
+        from skillbus.viz import RunLogger, VizConfig
+
+        self.task = task
+        self.t = task.time_grid()
+        self.logger = RunLogger(
+            VizConfig(save=out / "recording.rrd", connect=cfg.rerun_connect, spawn=cfg.rerun_spawn, serve=cfg.rerun_serve),
+            out.name, cfg.algorithm,
+        )
+        self.sim = simulator(task.sim)
+
+    def setup(self, demos) -> None:
+        from .loop import imitate
+
+        via_q = np.array([v.q for v in self.task.via_points])
+        via_flange, _ = self.sim.flange_pose(via_q)
+        self.logger.log_setup(demos, imitate(self.task, demos), self.t, [v.time for v in self.task.via_points],
+                              via_q, via_flange)
+
+    def update(self, row: dict, mean_result, batch: np.ndarray, evaluator) -> None:
+        from skillbus.rollout import commanded_trajectory
+
+        q = mean_result.execution.q
+        flange, _ = self.sim.flange_pose(q[::4])  # every 4th step: a smooth path at a quarter of the cost
+        rollouts = np.array([commanded_trajectory(self.task, w)[0] for w in batch]) if len(batch) else None
+        status = getattr(evaluator, "status", None)
+        self.logger.log_update(row, self.t, q, flange, rollouts,
+                               workers_alive=None if status is None else status.workers_alive,
+                               rollouts_per_second=None if status is None else status.rollouts_per_second)
+
+    def close(self) -> None:
+        self.logger.close()
 
 
 def _final_arrays(task: Task, result: LearnResult) -> dict[str, np.ndarray]:
@@ -149,7 +200,7 @@ def run(cfg: LearnConfig) -> Path:
             "demos": cfg.demos,
         },
     )
-    session = evaluator = bar = None
+    session = evaluator = bar = viz = None
     try:
         demos = None
         if cfg.distributed or cfg.demos == "recorder":
@@ -168,23 +219,33 @@ def run(cfg: LearnConfig) -> Path:
                 time=0.0,
             )
             evaluator = BusEvaluator(session, Path(out).name, task, cfg.bus, status)
+        if cfg.rerun:
+            viz = _RunViz(cfg, task, Path(out), demos)
         if cfg.progress and cfg.algorithm != "conditioning":
             from tqdm import tqdm
 
             bar = tqdm(total=max_updates, desc=f"{task.name} {cfg.algorithm}", unit="update", file=sys.stderr)
 
-        def on_update(row: dict) -> None:
+        def on_update(row: dict, mean_result, batch) -> None:
             writer.add_update(row)
             if evaluator is not None:
                 evaluator.publish_status(state="running", update=int(row["update"]), cost=row["cost"],
                                          via_point_error=row["via_point_error"])
+            if viz is not None:
+                viz.update(row, mean_result, batch, evaluator)
             if bar is not None:
                 if row["update"] > 0:
                     bar.update(1)
                 bar.set_postfix_str(f"cost {row['cost']:.4g}  via-point error {row['via_point_error']:.2e} rad")
 
+        if viz is not None and demos is None:
+            from .loop import task_demos
+
+            demos = task_demos(task)
+        if viz is not None:
+            viz.setup(demos)
         result = learn(task, cfg.algorithm, cfg.seed, evaluator=evaluator or InProcessEvaluator(),
-                       demos=demos, max_updates=cfg.updates, on_update=on_update)
+                       demos=demos, max_updates=cfg.updates, on_update=on_update, keep_mean_execution=viz is not None)
         bus_stats = None
         if evaluator is not None:
             evaluator.publish_status(state="finished")
@@ -200,6 +261,8 @@ def run(cfg: LearnConfig) -> Path:
             evaluator.close()
         if session is not None:
             session.close()
+        if viz is not None:
+            viz.close()
     writer.write_demos(result.demos)
     last = result.curve[-1]
     writer.finish(

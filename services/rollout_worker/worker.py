@@ -69,6 +69,7 @@ class WorkerConfig:
     credit_interval: float = 0.5
     task_timeout: float = 5.0
     log_level: str = "INFO"
+    rerun_connect: str | None = None
 
     def __post_init__(self) -> None:
         if self.processes < 1:
@@ -81,12 +82,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("-n", "--processes", type=int, default=os.cpu_count() or 1,
                         help="worker processes to start (default: one per core)")
     parser.add_argument("--credit-interval", type=float, default=0.5, help="seconds between idle credits")
+    parser.add_argument("--rerun-connect", metavar="URL", default=None,
+                        help="log each roll-out's time to the run's recording in this Rerun viewer")
     add_transport_args(parser)
 
 
 def config_from_args(args: argparse.Namespace) -> WorkerConfig:
     return WorkerConfig(transport=transport_from_args(args), processes=args.processes,
-                        credit_interval=args.credit_interval, log_level=args.log_level.upper())
+                        credit_interval=args.credit_interval, log_level=args.log_level.upper(),
+                        rerun_connect=args.rerun_connect)
 
 
 def new_worker_id() -> str:
@@ -114,6 +118,11 @@ class _Worker:
         self.tasks: OrderedDict[str, Task] = OrderedDict()
         self.served = 0
         self.errors = 0
+        self.viz = None
+        if cfg.rerun_connect:
+            from skillbus.viz import WorkerLogger
+
+            self.viz = WorkerLogger(cfg.rerun_connect, worker_id)
 
     # ------------------------------------------------------------------ serving
     def serve(self) -> None:
@@ -136,6 +145,8 @@ class _Worker:
             sub.undeclare()
             token.undeclare()
         finally:
+            if self.viz is not None:
+                self.viz.close()
             session.close()
             log.info("worker %s stopped after %d roll-outs (%d errors)", self.worker_id, self.served, self.errors)
 
@@ -179,6 +190,8 @@ class _Worker:
         )
         put(self.session, keys.result(job.run_id), encode(result))
         self.served += 1
+        if self.viz is not None:
+            self.viz.rollout(job.run_id, job.batch, elapsed)
         log.debug("done %s/%d/%d/%d in %.1f ms", job.run_id, job.batch, job.index, job.attempt, 1e3 * elapsed)
 
     def _reply_error(self, run_id: str, batch: int, index: int, attempt: int, error: str) -> None:

@@ -93,6 +93,28 @@ def _cmd_demos(args: argparse.Namespace) -> int:
     return run_command(args)
 
 
+def _cmd_view(args: argparse.Namespace) -> int:
+    """Open past runs in the Rerun viewer; several runs are overlaid in one view."""
+    from pathlib import Path
+
+    from .viz import build_comparison, open_in_viewer
+
+    runs = [Path(r) for r in args.runs]
+    for r in runs:
+        if not (r / "run.json").is_file():
+            raise FileNotFoundError(f"{r} is not a run folder (no run.json)")
+    if len(runs) == 1 and args.out is None:
+        path = runs[0] / "recording.rrd"
+    else:
+        path = Path(args.out) if args.out else runs[0].parent / "comparison.rrd"
+        labels = build_comparison(runs, path)
+        print(f"wrote {path}: {', '.join(labels)}")
+    if args.no_open:
+        print(f"recording: {path}")
+        return 0
+    return open_in_viewer([path])
+
+
 def _cmd_status(args: argparse.Namespace) -> int:
     from .status import collect_status, format_status
     from .transport import transport_from_args
@@ -143,6 +165,12 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("demos", help="import, simulate, record, list, show, export, delete demonstrations")
     demos_arguments(p)
     p.set_defaults(func=_cmd_demos)
+
+    p = sub.add_parser("view", help="open past runs in the Rerun viewer (several: overlaid curves)")
+    p.add_argument("runs", nargs="+", help="run folders")
+    p.add_argument("--out", default=None, help="where to write the comparison recording of several runs")
+    p.add_argument("--no-open", action="store_true", help="only write/print the recording's path")
+    p.set_defaults(func=_cmd_view)
 
     p = sub.add_parser("status", help="print the live runs and workers on the bus")
     p.add_argument("--timeout", type=float, default=2.0, help="seconds to wait for answers")

@@ -16,11 +16,7 @@ that uses them (spawned processes or separate commands).
 
 from __future__ import annotations
 
-import functools
-import os
-import tempfile
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 import pybullet
@@ -35,18 +31,9 @@ __all__ = [
     "joint_limits",
 ]
 
-from .ur5_model import FLANGE_LINK, JOINT_NAMES, joint_limits, package_share, urdf_path
+from .ur5_model import FLANGE_LINK, JOINT_NAMES, joint_limits, package_share, resolved_urdf, urdf_path
 
-
-@functools.lru_cache(maxsize=1)
-def _resolved_urdf() -> str:
-    """The URDF with ``package://`` mesh URIs made absolute, written once per process."""
-    text = urdf_path().read_text()
-    text = text.replace("package://", str(package_share()) + os.sep)
-    fd, name = tempfile.mkstemp(prefix="skillbus-ur5-", suffix=".urdf")
-    with os.fdopen(fd, "w") as f:
-        f.write(text)
-    return name
+_resolved_urdf = resolved_urdf  # the name the simulator uses
 
 
 @dataclass(frozen=True)

@@ -8,11 +8,13 @@ from __future__ import annotations
 
 import functools
 import importlib.metadata
+import os
+import tempfile
 from pathlib import Path
 
 import numpy as np
 
-__all__ = ["JOINT_NAMES", "FLANGE_LINK", "urdf_path", "package_share", "joint_limits"]
+__all__ = ["JOINT_NAMES", "FLANGE_LINK", "urdf_path", "package_share", "resolved_urdf", "joint_limits"]
 
 #: The six revolute joints, in the order of every joint vector in skillbus.
 JOINT_NAMES = (
@@ -72,3 +74,17 @@ def joint_limits() -> dict[str, np.ndarray]:
         raise RuntimeError(f"the UR5 URDF lacks the joints {missing}")
     arr = np.array([found[n] for n in JOINT_NAMES])
     return {"lower": arr[:, 0], "upper": arr[:, 1], "velocity": arr[:, 2], "effort": arr[:, 3]}
+
+
+@functools.lru_cache(maxsize=1)
+def resolved_urdf() -> str:
+    """The URDF with ``package://`` mesh URIs made absolute, written once per process.
+
+    PyBullet and Rerun's URDF loader both read it without a ROS package path.
+    """
+    text = urdf_path().read_text()
+    text = text.replace("package://", str(package_share()) + os.sep)
+    fd, name = tempfile.mkstemp(prefix="skillbus-ur5-", suffix=".urdf")
+    with os.fdopen(fd, "w") as f:
+        f.write(text)
+    return name

@@ -1,0 +1,304 @@
+"""Rerun behind one module: what a run shows, live and in its saved recording.
+
+One application id (``skillbus``) across the services; one recording per run, its id
+the run id, so the learner and the workers of a run log into the same recording.
+Timelines: ``update`` (learning) and ``time`` (seconds within the trajectory).
+
+Entity paths (docs/visualisation.md):
+
+    learning/<algorithm>/cost/{total,smoothness,via_point,terminal}   Scalars per update
+    learning/<algorithm>/log10_cost, via_point_error, sigma, rollouts_per_second, workers_alive
+    joints/<joint>/demos, promp_mean, promp_band   2D strips (x = t in s, y = -q in rad), static
+    joints/<joint>/via_points                      2D points, static
+    joints/<joint>/mean, rollouts                  2D strips per update
+    robot/...                                      the UR5 from its URDF with meshes
+    robot/joints/<joint>                           joint transforms along the mean trajectory
+    robot/flange_path, robot/via_points            3D, the flange path and the via-points (FK)
+    workers/<worker_id>/rollout_ms                 when workers are asked to (timeline ``batch``)
+
+The 2D joint plots draw -q: Rerun's 2D views point y down, so positive angles point up.
+
+Logging never stops or stalls a run: the SDK batches and sends on its own thread, and a
+missing viewer only means the gRPC sink drops what it cannot deliver.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+import rerun as rr
+import rerun.blueprint as rrb
+import rerun.urdf as rru
+from scipy.spatial.transform import Rotation
+
+from .ur5_model import JOINT_NAMES, resolved_urdf
+
+__all__ = ["APP_ID", "VizConfig", "RunLogger", "WorkerLogger", "open_in_viewer"]
+
+APP_ID = "skillbus"
+log = logging.getLogger("skillbus.viz")
+
+_COLORS = {"bayes-pi2": (230, 85, 13), "pi2": (49, 130, 189), "conditioning": (49, 163, 84)}
+
+
+@dataclass(frozen=True)
+class VizConfig:
+    """Where a run's recording goes.
+
+    Attributes
+    ----------
+    save : Path or None
+        .rrd file (default: <run>/recording.rrd); None for no file.
+    connect : str or None
+        gRPC URL of a running viewer, e.g. rerun+http://127.0.0.1:9876/proxy.
+    spawn : bool
+        Start a native viewer and stream to it.
+    serve : bool
+        Serve the web viewer (and a gRPC server it reads from).
+    rollouts : bool
+        Also draw the K roll-outs of every update.
+    """
+
+    save: Path | None = None
+    connect: str | None = None
+    spawn: bool = False
+    serve: bool = False
+    rollouts: bool = True
+
+
+def _sinks(cfg: VizConfig, rec: rr.RecordingStream) -> None:
+    sinks = []
+    if cfg.save is not None:
+        sinks.append(rr.FileSink(str(cfg.save)))
+    if cfg.spawn:
+        rr.spawn(connect=False)
+        sinks.append(rr.GrpcSink())
+    if cfg.connect:
+        sinks.append(rr.GrpcSink(cfg.connect))
+    if cfg.serve:
+        url = rec.serve_grpc()
+        rr.serve_web_viewer(connect_to=url)
+        log.info("web viewer serving %s", url)
+    if sinks:
+        rec.set_sinks(*sinks)
+
+
+def blueprint(algorithms: Sequence[str]) -> rrb.Blueprint:
+    """Default layout: learning curves, the six joints, the robot in 3D."""
+    joints = [rrb.Spatial2DView(origin=f"joints/{name}", name=f"{name} (t s, -q rad)") for name in JOINT_NAMES]
+    curves = rrb.Vertical(
+        rrb.TimeSeriesView(origin="learning", contents=[f"learning/{a}/log10_cost" for a in algorithms],
+                           name="log10 cost of the mean"),
+        rrb.TimeSeriesView(origin="learning", contents=[f"learning/{a}/via_point_error" for a in algorithms],
+                           name="via-point error (rad)"),
+        rrb.TimeSeriesView(origin="learning", contents=[f"learning/{a}/cost/**" for a in algorithms],
+                           name="cost parts"),
+    )
+    return rrb.Blueprint(
+        rrb.Horizontal(
+            rrb.Vertical(rrb.Spatial3DView(origin="robot", name="UR5"), curves, row_shares=[3, 2]),
+            rrb.Grid(*joints, grid_columns=2),
+            column_shares=[1, 1],
+        ),
+        rrb.TimePanel(state="expanded"),
+        collapse_panels=False,
+    )
+
+
+def joint_transforms(joint, values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Translations (n, 3) and xyzw quaternions (n, 4) of a revolute URDF joint at ``values``.
+
+    URDF: parent -> child = origin (xyz, rpy fixed-axis) then a rotation about ``axis``.
+    The same as ``UrdfJoint.compute_transform`` for each value (tests/test_viz.py), at a
+    hundredth of the cost.
+    """
+    origin = Rotation.from_euler("xyz", joint.origin_rpy)
+    motion = Rotation.from_rotvec(np.outer(np.asarray(values, dtype=float), joint.axis))
+    quaternion = (origin * motion).as_quat()  # scipy: (x, y, z, w)
+    translation = np.tile(np.asarray(joint.origin_xyz, dtype=float), (len(values), 1))
+    return translation, quaternion
+
+
+def _strips(t: np.ndarray, curves: np.ndarray) -> list[np.ndarray]:
+    """One 2D strip (t, -q) per row of ``curves`` (n_curves, n_steps)."""
+    return [np.column_stack([t, -c]) for c in np.atleast_2d(curves)]
+
+
+class RunLogger:
+    """Logs one learning run.
+
+    Parameters
+    ----------
+    cfg : VizConfig
+    run_id : str
+    algorithm : str
+    """
+
+    def __init__(self, cfg: VizConfig, run_id: str, algorithm: str) -> None:
+        self.algorithm = algorithm
+        self.cfg = cfg
+        self.rec = rr.RecordingStream(APP_ID, recording_id=run_id)
+        _sinks(cfg, self.rec)
+        self.rec.send_recording_name(run_id)
+        self.rec.send_blueprint(blueprint([algorithm]))
+        self._robot = rru.UrdfTree.from_file_path(resolved_urdf(), entity_path_prefix="robot")
+        self._robot.log_urdf_to_recording(self.rec)
+        self._joints = [self._robot.get_joint_by_name(n) for n in JOINT_NAMES]
+        self._color = _COLORS.get(algorithm, (120, 120, 120))
+
+    # ------------------------------------------------------------ static
+    def log_setup(self, demos, promp, t: np.ndarray, via_times, via_q: np.ndarray, via_flange: np.ndarray) -> None:
+        """Demos, the ProMP's mean +- 2 std, the via-points (joint and Cartesian)."""
+        mean, std = promp.distribution(t)
+        for j, name in enumerate(JOINT_NAMES):
+            base = f"joints/{name}"
+            self.rec.log(f"{base}/demos", rr.LineStrips2D([np.column_stack([d.t, -d.q[:, j]]) for d in demos],
+                                                          colors=(150, 150, 150), radii=0.004), static=True)
+            self.rec.log(f"{base}/promp_mean", rr.LineStrips2D(_strips(t, mean[:, j]), colors=(40, 40, 40),
+                                                               radii=0.006), static=True)
+            band = np.vstack([mean[:, j] + 2 * std[:, j], mean[:, j] - 2 * std[:, j]])
+            self.rec.log(f"{base}/promp_band", rr.LineStrips2D(_strips(t, band), colors=(100, 100, 100),
+                                                               radii=0.003), static=True)
+            self.rec.log(f"{base}/via_points", rr.Points2D(np.column_stack([via_times, -via_q[:, j]]),
+                                                           colors=(220, 20, 60), radii=0.03), static=True)
+        self.rec.log("robot/via_points", rr.Points3D(via_flange, colors=(220, 20, 60), radii=0.015), static=True)
+
+    # -------------------------------------------------------- per update
+    def log_update(self, row: dict, t: np.ndarray, q_mean: np.ndarray, flange: np.ndarray,
+                   rollouts_q: np.ndarray | None = None, workers_alive: int | None = None,
+                   rollouts_per_second: float | None = None) -> None:
+        """One row of the learning curve and the trajectories of that update.
+
+        Parameters
+        ----------
+        row : dict
+            A curve row (skillbus.runs.CURVE_COLUMNS).
+        t : array, shape (n_steps,)
+        q_mean : array, shape (n_steps, 6)
+            Executed trajectory of the noise-free policy.
+        flange : array, shape (n_steps, 3)
+            Its flange path.
+        rollouts_q : array, shape (K, n_steps, 6), optional
+            Commanded trajectories of the update's roll-outs.
+        """
+        rec = self.rec
+        rec.reset_time()
+        rec.set_time("update", sequence=int(row["update"]))
+        base = f"learning/{self.algorithm}"
+        for part in ("smoothness", "via_point", "terminal"):
+            rec.log(f"{base}/cost/{part}", rr.Scalars(float(row[part])))
+        rec.log(f"{base}/cost/total", rr.Scalars(float(row["cost"])))
+        rec.log(f"{base}/log10_cost", rr.Scalars(float(np.log10(max(row["cost"], 1e-300)))))
+        rec.log(f"{base}/via_point_error", rr.Scalars(float(row["via_point_error"])))
+        rec.log(f"{base}/sigma", rr.Scalars(float(row["sigma"])))
+        if rollouts_per_second is not None:
+            rec.log(f"{base}/rollouts_per_second", rr.Scalars(float(rollouts_per_second)))
+        if workers_alive is not None:
+            rec.log(f"{base}/workers_alive", rr.Scalars(float(workers_alive)))
+        for j, name in enumerate(JOINT_NAMES):
+            rec.log(f"joints/{name}/mean", rr.LineStrips2D(_strips(t, q_mean[:, j]), colors=self._color, radii=0.008))
+            if rollouts_q is not None and self.cfg.rollouts and len(rollouts_q):
+                rec.log(f"joints/{name}/rollouts", rr.LineStrips2D(_strips(t, rollouts_q[:, :, j]),
+                                                                   colors=(*self._color, 90), radii=0.002))
+        rec.log("robot/flange_path", rr.LineStrips3D([flange], colors=self._color, radii=0.004))
+        # The robot along the mean trajectory: one transform per joint and time step.
+        update = np.full(len(t), int(row["update"]))
+        for j, joint in enumerate(self._joints):
+            translation, quaternion = joint_transforms(joint, q_mean[:, j])
+            rec.send_columns(
+                f"robot/joints/{joint.name}",
+                indexes=[rr.TimeColumn("time", duration=t), rr.TimeColumn("update", sequence=update)],
+                columns=rr.Transform3D.columns(
+                    translation=translation, quaternion=quaternion,
+                    parent_frame=[joint.parent_link] * len(t), child_frame=[joint.child_link] * len(t),
+                ),
+            )
+        rec.reset_time()
+
+    def close(self) -> None:
+        _close(self.rec)
+
+
+def _close(rec: rr.RecordingStream, timeout: float = 5.0) -> None:
+    """Flush and disconnect, bounded: a missing or slow viewer must not hold the run."""
+    import threading
+
+    try:
+        rec.flush(timeout_sec=timeout)
+    except RuntimeError as exc:  # e.g. "gRPC has been unable to connect": the file sink is written
+        log.warning("Rerun viewer unreachable, live data dropped: %s", exc)
+    done = threading.Thread(target=rec.disconnect, daemon=True)
+    done.start()
+    done.join(timeout)
+
+
+class WorkerLogger:
+    """A worker's roll-out timing, into the recording of the run it served."""
+
+    def __init__(self, connect: str, worker_id: str) -> None:
+        self.connect = connect
+        self.worker_id = worker_id
+        self._recs: dict[str, rr.RecordingStream] = {}
+
+    def rollout(self, run_id: str, batch: int, seconds: float) -> None:
+        rec = self._recs.get(run_id)
+        if rec is None:
+            if len(self._recs) >= 8:  # keep the few most recent runs
+                _close(self._recs.pop(next(iter(self._recs))), timeout=0.5)
+            rec = self._recs[run_id] = rr.RecordingStream(APP_ID, recording_id=run_id)
+            rec.set_sinks(rr.GrpcSink(self.connect))
+        rec.set_time("batch", sequence=int(batch))  # the learner's evaluation number (docs/protocol.md)
+        rec.log(f"workers/{self.worker_id}/rollout_ms", rr.Scalars(1e3 * seconds))
+
+    def close(self) -> None:
+        for rec in self._recs.values():
+            _close(rec, timeout=2.0)
+
+
+def open_in_viewer(paths: Sequence[Path]) -> int:
+    """Open .rrd files in the native viewer (`rerun FILE...`); returns its exit code."""
+    import subprocess
+    import sys
+
+    missing = [str(p) for p in paths if not Path(p).is_file()]
+    if missing:
+        raise FileNotFoundError(f"no recording at {missing[0]}")
+    exe = Path(sys.executable).with_name("rerun")
+    cmd = [str(exe) if exe.exists() else "rerun", *map(str, paths)]
+    return subprocess.call(cmd)
+
+
+def build_comparison(runs: Sequence[Path], out: Path) -> list[str]:
+    """One recording that overlays the learning curves of several run folders.
+
+    Each run's curve.csv is logged under ``learning/<label>/...`` with its label the
+    algorithm (``<algorithm>_s<seed>`` when two runs share an algorithm), so PI2 and
+    Bayesian-PI2 on the same task show in one view. Returns the labels.
+    """
+    import json
+
+    from .runs import read_curve
+
+    metas = [json.loads((Path(r) / "run.json").read_text()) for r in runs]
+    algorithms = [m["algorithm"] for m in metas]
+    labels = [a if algorithms.count(a) == 1 else f"{a}_s{m['seed']}" for a, m in zip(algorithms, metas)]
+    rec = rr.RecordingStream(APP_ID, recording_id="compare-" + "-".join(Path(r).name for r in runs)[:200])
+    rec.set_sinks(rr.FileSink(str(out)))
+    rec.send_blueprint(blueprint(labels))
+    for run, label in zip(runs, labels):
+        curve = read_curve(run)
+        updates = rr.TimeColumn("update", sequence=curve["update"].astype(int))
+        series = {
+            "cost/total": curve["cost"], "cost/smoothness": curve["smoothness"], "cost/via_point": curve["via_point"],
+            "cost/terminal": curve["terminal"], "log10_cost": np.log10(np.maximum(curve["cost"], 1e-300)),
+            "via_point_error": curve["via_point_error"], "sigma": curve["sigma"],
+        }
+        for name, values in series.items():
+            rec.send_columns(f"learning/{label}/{name}", indexes=[updates], columns=rr.Scalars.columns(scalars=values))
+    rec.flush()
+    rec.disconnect()
+    return labels

@@ -1,0 +1,134 @@
+"""Rerun recordings: written by real runs, read back with Rerun's own reader and CLI."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import time
+from collections import Counter
+from pathlib import Path
+
+import numpy as np
+import pytest
+import rerun as rr
+import rerun.urdf as rru
+
+from skillbus.ur5_model import JOINT_NAMES, resolved_urdf
+from skillbus.viz import joint_transforms
+
+from .conftest import ROOT, free_port
+
+TASK = ROOT / "tasks" / "paper_5_1.toml"
+RERUN = Path(sys.executable).with_name("rerun")
+pytestmark = pytest.mark.slow
+
+
+def learn(out: Path, *extra: str) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, "-m", "skillbus.cli", "learn", str(TASK), "--updates", "3", "--seed", "4",
+         "--out", str(out), "--no-progress", *extra],
+        capture_output=True, text=True, timeout=300,
+    )
+
+
+def read_back(path: Path) -> tuple[Counter, dict[str, set], list]:
+    reader = rr.chunk.RrdReader(path)
+    rows: Counter = Counter()
+    timelines: dict[str, set] = {}
+    for chunk in reader.stream():
+        rows[chunk.entity_path] += chunk.num_rows
+        timelines.setdefault(chunk.entity_path, set()).update(chunk.timeline_names)
+    return rows, timelines, reader.recordings()
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory):
+    root = tmp_path_factory.mktemp("viz")
+    logged, plain = root / "logged", root / "plain"
+    for out, extra in ((logged, ()), (plain, ("--no-rerun",))):
+        done = learn(out, *extra)
+        assert done.returncode == 0, done.stderr
+    return logged, plain
+
+
+def test_recording_verifies_and_has_every_entity_with_the_right_rows(runs):
+    logged, _ = runs
+    path = logged / "recording.rrd"
+    verify = subprocess.run([str(RERUN), "rrd", "verify", str(path)], capture_output=True, text=True, timeout=120)
+    assert verify.returncode == 0, verify.stderr
+    rows, timelines, recordings = read_back(path)
+    (store,) = recordings
+    assert store.application_id == "skillbus" and store.recording_id == logged.name
+    n_updates, n_steps = 3, 376
+    for part in ("total", "smoothness", "via_point", "terminal"):
+        assert rows[f"/learning/bayes-pi2/cost/{part}"] == n_updates + 1
+        assert "update" in timelines[f"/learning/bayes-pi2/cost/{part}"]
+    for name in ("log10_cost", "via_point_error", "sigma"):
+        assert rows[f"/learning/bayes-pi2/{name}"] == n_updates + 1
+    for joint in JOINT_NAMES:
+        assert rows[f"/joints/{joint}/mean"] == n_updates + 1
+        assert rows[f"/joints/{joint}/rollouts"] == n_updates  # the imitation row has no roll-outs
+        for static in ("demos", "promp_mean", "promp_band", "via_points"):
+            assert rows[f"/joints/{joint}/{static}"] == 1
+            assert timelines[f"/joints/{joint}/{static}"] == set()
+        assert rows[f"/robot/joints/{joint}"] == (n_updates + 1) * n_steps
+        assert {"time", "update"} <= timelines[f"/robot/joints/{joint}"]
+    assert rows["/robot/flange_path"] == n_updates + 1
+    assert rows["/robot/via_points"] == 1
+    # The UR5 model with its meshes.
+    meshes = [e for e in rows if e.startswith("/robot/ur5/visual_geometries/")]
+    assert len(meshes) >= 7
+
+
+def test_learned_weights_are_bit_identical_with_logging_on_and_off(runs):
+    logged, plain = runs
+    assert not (plain / "recording.rrd").exists()
+    with np.load(logged / "result.npz") as a, np.load(plain / "result.npz") as b:
+        assert np.array_equal(a["weights"], b["weights"])
+        assert np.array_equal(a["q"], b["q"])
+
+
+def test_a_missing_viewer_does_not_stop_the_run(tmp_path, runs):
+    logged, _ = runs
+    out = tmp_path / "run"
+    started = time.monotonic()
+    done = learn(out, "--rerun-connect", f"rerun+http://127.0.0.1:{free_port()}/proxy")
+    assert done.returncode == 0, done.stderr
+    assert time.monotonic() - started < 120
+    with np.load(out / "result.npz") as a, np.load(logged / "result.npz") as b:
+        assert np.array_equal(a["weights"], b["weights"])
+    # The file sink still has the whole recording.
+    rows, _, _ = read_back(out / "recording.rrd")
+    assert rows["/learning/bayes-pi2/cost/total"] == 4
+
+
+def test_view_overlays_several_runs_in_one_recording(tmp_path, runs):
+    logged, plain = runs
+    other = tmp_path / "pi2"
+    done = subprocess.run(
+        [sys.executable, "-m", "skillbus.cli", "learn", str(TASK), "--algorithm", "pi2", "--updates", "2",
+         "--out", str(other), "--no-progress", "--no-rerun"], capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    out = tmp_path / "compare.rrd"
+    view = subprocess.run([sys.executable, "-m", "skillbus.cli", "view", str(logged), str(other), "--out", str(out),
+                           "--no-open"], capture_output=True, text=True, timeout=120)
+    assert view.returncode == 0, view.stderr
+    rows, _, _ = read_back(out)
+    assert rows["/learning/bayes-pi2/cost/total"] == 4
+    assert rows["/learning/pi2/cost/total"] == 3
+    bad = subprocess.run([sys.executable, "-m", "skillbus.cli", "view", str(tmp_path)], capture_output=True, text=True)
+    assert bad.returncode == 2 and "not a run folder" in bad.stderr
+
+
+def test_joint_transforms_match_rerun_urdf_joints():
+    tree = rru.UrdfTree.from_file_path(resolved_urdf(), entity_path_prefix="robot")
+    values = np.array([0.0, 0.4, -1.3, 2.9])
+    for name in JOINT_NAMES:
+        joint = tree.get_joint_by_name(name)
+        translation, quaternion = joint_transforms(joint, values)
+        for v, tr, qu in zip(values, translation, quaternion):
+            ref = joint.compute_transform(float(v), clamp=False)
+            ref_q = np.array(ref.quaternion.as_arrow_array().to_pylist()[0])
+            ref_t = np.array(ref.translation.as_arrow_array().to_pylist()[0])
+            assert min(np.abs(ref_q - qu).max(), np.abs(ref_q + qu).max()) < 1e-6
+            np.testing.assert_allclose(tr, ref_t, atol=1e-6)
