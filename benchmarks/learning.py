@@ -339,6 +339,10 @@ def machine_info() -> dict:
         "nproc": os.cpu_count(),
         "platform": platform.platform(),
         "python": sys.version.split()[0],
+        "commit": subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"],
+                                 capture_output=True, text=True).stdout.strip(),
+        "dirty": bool(subprocess.run(["git", "-C", str(ROOT), "status", "--porcelain", "--untracked-files=no"],
+                                     capture_output=True, text=True).stdout.strip()),
         "packages": {p: version(p) for p in ("numpy", "scipy", "pybullet", "example-robot-data", "matplotlib", "skillbus")},
     }
 
@@ -366,6 +370,7 @@ def main(argv: list[str] | None = None) -> int:
     started = time.perf_counter()
     date = _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
     load_start = list(os.getloadavg())
+    machine = machine_info()  # at the start: the commit the workers import
     runs: list[dict] = []
     ctx = mp.get_context("spawn")
     with ctx.Pool(args.workers, maxtasksperchild=None) as pool:
@@ -385,7 +390,7 @@ def main(argv: list[str] | None = None) -> int:
     meta = {
         "command": ".venv/bin/python benchmarks/learning.py " + " ".join(argv if argv is not None else sys.argv[1:]),
         "date_utc": date,
-        "machine": machine_info(),
+        "machine": machine,
         "workers": args.workers,
         "start_method": "spawn",
         "seeds": args.seeds,

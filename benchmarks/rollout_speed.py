@@ -20,12 +20,14 @@ so that slow drifts and noise from other processes hit every variant alike:
   step      the pure stepping loop: the same reset, then only the
             (n_steps - 1) * physics_substeps ``stepSimulation`` calls (extra information:
             the floor set by the physics engine itself).
-  breakdown (extra information, also interleaved): ``bare_numpy`` is the bare loop fed
-            the way ``execute`` feeds PyBullet (numpy rows as position targets plus the
-            all-zero numpy velocity-target rows it sends when velocity_feedforward is
-            off), so execute - bare_numpy is the recording; ``promp`` is
-            ``commanded_trajectory(task, weights)``; ``cost`` is ``via_point_cost`` on a
-            recorded execution.
+  breakdown (extra information, also interleaved): ``bare_lists`` is the bare loop fed
+            the way ``execute`` feeds PyBullet since commit dd0995d (``q_cmd.tolist()``
+            inside the timed call, rows as plain lists, no velocity targets when
+            velocity_feedforward is off), so execute - bare_lists is the recording;
+            ``bare_numpy`` is the bare loop fed the way ``execute`` did before dd0995d
+            (numpy rows plus all-zero numpy velocity-target rows), to show what that
+            change saves; ``promp`` is ``commanded_trajectory(task, weights)``; ``cost``
+            is ``via_point_cost`` on a recorded execution.
 
 Reported: median ms per call of each, roll-outs per second = 1000 / median, and the
 ratio rollout / bare (target <= 1.10) as the median of the paired per-repetition
@@ -85,6 +87,10 @@ def machine_info() -> dict:
         "nproc": os.cpu_count(),
         "platform": platform.platform(),
         "python": sys.version.split()[0],
+        "commit": subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"],
+                                 capture_output=True, text=True).stdout.strip(),
+        "dirty": bool(subprocess.run(["git", "-C", str(ROOT), "status", "--porcelain", "--untracked-files=no"],
+                                     capture_output=True, text=True).stdout.strip()),
         "packages": {p: version(p) for p in ("numpy", "pybullet", "example-robot-data", "skillbus")},
         "load_average_at_start": list(os.getloadavg()),
     }
@@ -134,6 +140,26 @@ def make_bare(task, q_cmd: np.ndarray, qd_sent: np.ndarray):
             last = states(robot, joints, physicsClientId=c)
         return last
 
+    def bare_lists():
+        rows = q_cmd.tolist()
+        reset()
+        last = None
+        for i in range(1, len(rows)):
+            control(
+                robot,
+                joints,
+                POSITION,
+                targetPositions=rows[i],
+                forces=forces,
+                positionGains=kp,
+                velocityGains=kd,
+                physicsClientId=c,
+            )
+            for _ in range(n_sub):
+                step(physicsClientId=c)
+            last = states(robot, joints, physicsClientId=c)
+        return last
+
     def bare_numpy():
         reset()
         last = None
@@ -159,7 +185,7 @@ def make_bare(task, q_cmd: np.ndarray, qd_sent: np.ndarray):
         for _ in range(n_control * n_sub):
             step(physicsClientId=c)
 
-    return sim, bare, bare_numpy, stepping
+    return sim, bare, bare_lists, bare_numpy, stepping
 
 
 def summarize(samples_ms: list[float]) -> dict:
@@ -187,14 +213,16 @@ def main(argv: list[str] | None = None) -> int:
     cpu = allowed[-1] if args.cpu is None else args.cpu
     os.sched_setaffinity(0, {cpu})
 
+    machine = machine_info()  # before the measurement: load average and commit at the start
     task = load_task(args.task)
     weights = np.array(imitate(task, task_demos(task)).mean)
     q_cmd, qd_cmd, _ = commanded_trajectory(task, weights)
     start = np.array(task.skill.start)
     ours_sim = simulator(task.sim)  # the cached simulator rollout() uses
-    # What execute() sends as velocity targets: qd_cmd, or zeros without feed-forward.
+    # What execute() sent as velocity targets before dd0995d: qd_cmd, or zeros without
+    # feed-forward (it now sends none without feed-forward; PyBullet's default is 0).
     qd_sent = qd_cmd if task.sim.velocity_feedforward else np.zeros_like(qd_cmd)
-    bare_sim, bare, bare_numpy, stepping = make_bare(task, q_cmd, qd_sent)
+    bare_sim, bare, bare_lists, bare_numpy, stepping = make_bare(task, q_cmd, qd_sent)
 
     # Sanity: the bare loop drives the same physics as the roll-out (velocity targets
     # are 0 in both: velocity_feedforward is off), so its final state must be equal.
@@ -215,6 +243,7 @@ def main(argv: list[str] | None = None) -> int:
         "execute": lambda: ours_sim.execute(q_cmd, qd_cmd, start),
         "bare": bare,
         "step": stepping,
+        "bare_lists": bare_lists,
         "bare_numpy": bare_numpy,
         "promp": lambda: commanded_trajectory(task, weights),
         "cost": lambda: via_point_cost(
@@ -242,7 +271,7 @@ def main(argv: list[str] | None = None) -> int:
     result = {
         "command": ".venv/bin/python benchmarks/rollout_speed.py " + " ".join(argv or sys.argv[1:]),
         "date_utc": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
-        "machine": machine_info(),
+        "machine": machine,
         "pinned_cpu": cpu,
         "task": task.name,
         "duration_s": task.skill.duration,
@@ -279,7 +308,8 @@ def main(argv: list[str] | None = None) -> int:
         "execute": "`UR5Sim.execute` only",
         "bare": "bare PyBullet control loop",
         "step": "pure `stepSimulation` loop",
-        "bare_numpy": "(breakdown) bare loop fed numpy rows + zero velocity targets",
+        "bare_lists": "(breakdown) bare loop fed as `execute` feeds it (`tolist()` rows, no velocity targets)",
+        "bare_numpy": "(breakdown) bare loop fed as before dd0995d (numpy rows + zero velocity targets)",
         "promp": "(breakdown) `commanded_trajectory` (ProMP q, qd, qdd)",
         "cost": "(breakdown) `via_point_cost` (Eq. 17)",
     }
