@@ -100,7 +100,12 @@ def blueprint(algorithms: Sequence[str]) -> rrb.Blueprint:
     )
     return rrb.Blueprint(
         rrb.Horizontal(
-            rrb.Vertical(rrb.Spatial3DView(origin="robot", name="UR5"), curves, row_shares=[3, 2]),
+            rrb.Vertical(
+                # Visual meshes only: drawing the collision meshes too makes both flicker.
+                rrb.Spatial3DView(origin="robot", name="UR5",
+                                  contents=["+ /robot/**", "- /robot/ur5/collision_geometries/**"]),
+                curves, row_shares=[3, 2],
+            ),
             rrb.Grid(*joints, grid_columns=2),
             column_shares=[1, 1],
         ),
