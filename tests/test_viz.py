@@ -71,7 +71,7 @@ def test_recording_verifies_and_has_every_entity_with_the_right_rows(runs):
         for static in ("demos", "promp_mean", "promp_band", "via_points"):
             assert rows[f"/joints/{joint}/{static}"] == 1
             assert timelines[f"/joints/{joint}/{static}"] == set()
-        assert rows[f"/robot/joints/{joint}"] == (n_updates + 1) * n_steps
+        assert rows[f"/robot/joints/{joint}"] == (n_updates + 1) * len(range(0, n_steps, 2))
         assert {"time", "update"} <= timelines[f"/robot/joints/{joint}"]
     assert rows["/robot/flange_path"] == n_updates + 1
     assert rows["/robot/via_points"] == 1

@@ -143,7 +143,7 @@ class _RunViz:
         from skillbus.rollout import commanded_trajectory
 
         q = mean_result.execution.q
-        flange, _ = self.sim.flange_pose(q[::4])  # every 4th step: a smooth path at a quarter of the cost
+        flange, _ = self.sim.flange_pose(q[::8])  # every 8th step (64 ms): a smooth path at an eighth of the cost
         rollouts = np.array([commanded_trajectory(self.task, w)[0] for w in batch]) if len(batch) else None
         status = getattr(evaluator, "status", None)
         self.logger.log_update(row, self.t, q, flange, rollouts,

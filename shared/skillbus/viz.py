@@ -12,7 +12,7 @@ Entity paths (docs/visualisation.md):
     joints/<joint>/via_points                      2D points, static
     joints/<joint>/mean, rollouts                  2D strips per update
     robot/...                                      the UR5 from its URDF with meshes
-    robot/joints/<joint>                           joint transforms along the mean trajectory
+    robot/joints/<joint>                           joint transforms along the mean trajectory (62.5 Hz)
     robot/flange_path, robot/via_points            3D, the flange path and the via-points (FK)
     workers/<worker_id>/rollout_ms                 when workers are asked to (timeline ``batch``)
 
@@ -151,8 +151,13 @@ class RunLogger:
         self.rec.send_recording_name(run_id)
         self.rec.send_blueprint(blueprint([algorithm]))
         self._robot = rru.UrdfTree.from_file_path(resolved_urdf(), entity_path_prefix="robot")
-        self._robot.log_urdf_to_recording(self.rec)
         self._joints = [self._robot.get_joint_by_name(n) for n in JOINT_NAMES]
+        # Logging the URDF reads and converts ~5 MB of meshes: do it beside the learner's
+        # first roll-outs instead of before them.
+        import threading
+
+        self._model = threading.Thread(target=self._robot.log_urdf_to_recording, args=(self.rec,), daemon=True)
+        self._model.start()
         self._color = _COLORS.get(algorithm, (120, 120, 120))
 
     # ------------------------------------------------------------ static
@@ -207,24 +212,28 @@ class RunLogger:
         for j, name in enumerate(JOINT_NAMES):
             rec.log(f"joints/{name}/mean", rr.LineStrips2D(_strips(t, q_mean[:, j]), colors=self._color, radii=0.008))
             if rollouts_q is not None and self.cfg.rollouts and len(rollouts_q):
-                rec.log(f"joints/{name}/rollouts", rr.LineStrips2D(_strips(t, rollouts_q[:, :, j]),
+                # Thin context lines: every 4th step (32 ms apart) is smooth enough.
+                rec.log(f"joints/{name}/rollouts", rr.LineStrips2D(_strips(t[::4], rollouts_q[:, ::4, j]),
                                                                    colors=(*self._color, 90), radii=0.002))
         rec.log("robot/flange_path", rr.LineStrips3D([flange], colors=self._color, radii=0.004))
-        # The robot along the mean trajectory: one transform per joint and time step.
-        update = np.full(len(t), int(row["update"]))
+        # The robot along the mean trajectory: one transform per joint every other control
+        # step (62.5 Hz, smooth to the eye at half the cost).
+        t_anim, q_anim = t[::2], q_mean[::2]
+        update = np.full(len(t_anim), int(row["update"]))
         for j, joint in enumerate(self._joints):
-            translation, quaternion = joint_transforms(joint, q_mean[:, j])
+            translation, quaternion = joint_transforms(joint, q_anim[:, j])
             rec.send_columns(
                 f"robot/joints/{joint.name}",
-                indexes=[rr.TimeColumn("time", duration=t), rr.TimeColumn("update", sequence=update)],
+                indexes=[rr.TimeColumn("time", duration=t_anim), rr.TimeColumn("update", sequence=update)],
                 columns=rr.Transform3D.columns(
                     translation=translation, quaternion=quaternion,
-                    parent_frame=[joint.parent_link] * len(t), child_frame=[joint.child_link] * len(t),
+                    parent_frame=[joint.parent_link] * len(t_anim), child_frame=[joint.child_link] * len(t_anim),
                 ),
             )
         rec.reset_time()
 
     def close(self) -> None:
+        self._model.join()
         _close(self.rec)
 
 
