@@ -1,0 +1,692 @@
+""".venv/bin/python benchmarks/bus_throughput.py
+
+What does the rollout service over Zenoh cost, and does it scale from 1 to 2 workers?
+
+Starts, as separate processes each in its own process group (killed at the end, also on
+error), a Zenoh router ``python -m skillbus.cli router --listen tcp/127.0.0.1:<free port>``
+and rollout workers ``python -m skillbus.cli worker -n 1 --connect <that endpoint>``
+(one process each), and measures in this one run:
+
+1. Throughput on the 3 s task (default tasks/paper_5_1.toml, 376 control steps). The same
+   batches of weights (weights = ProMP mean of the
+   task's simulated demonstrations + seeded Gaussian noise, sigma 0.05; default 24
+   batches x 10 roll-outs) go through
+
+     inproc   ``InProcessEvaluator`` in this process;
+     bus1     ``BusEvaluator`` with 1 worker process;
+     bus2     ``BusEvaluator`` with 2 worker processes;
+     pool2    ``multiprocessing.Pool`` ('spawn' context) with 2 processes, whose
+              initializer parses the task and warms the simulator; ``map`` over the
+              roll-outs of a batch (chunksize 1) returning the per-step costs;
+     pool1    the same Pool with 1 process.
+
+   The batches are split into rounds (default 6, 4 batches each) run in mirrored order
+   (inproc bus1 bus2 pool2 pool1, then pool1 pool2 bus2 bus1 inproc, ...) so that slow
+   drifts hit every path alike, and each ratio's two paths run back to back in every
+   round (the per-round ratios are reported too, as median and range); every path runs one untimed warm-up batch (other weights) at the
+   start of each of its phases, and the bus paths warm up until every live worker has
+   returned a result. The router and worker 1 stay up for the whole run; worker 2 is
+   started before each forward round's bus2 phase and stopped (SIGTERM) before each
+   mirrored round's bus1 phase.
+   Reported per path: roll-outs/s (roll-outs / summed batch wall time), CPU seconds of
+   this (learner) process (``time.process_time``, all its threads: Zenoh's included), of
+   the router and worker processes or the pool processes (``/proc/<pid>/stat``), and the
+   busy CPU of every other process on the machine (``/proc/stat`` minus ours: the noise
+   from other users, in cores; the hypervisor's steal time is reported apart). Ratios:
+   bus1/inproc (target >= 0.95, i.e. the bus costs under 5 %), bus2/bus1 (target
+   >= 1.8), pool2/pool1 (reference: what 2 processes give on this machine without any
+   bus), bus2/pool2. Every path's per-step costs must equal the in-process ones bit for
+   bit (asserted; the bus paths also compare via-point errors and tracking errors).
+
+2. The per-message cost, exposed by a light roll-out: the task with skill.duration 0.05 s
+   (7 control steps) and its via-point at 0.025 s, made by editing the TOML text and
+   ``parse_task``; weights = ProMP mean of its own demonstrations + noise. 500 roll-outs
+   in batches of 50 (defaults) in process and on the bus with 1 worker, interleaved batch
+   by batch (in-process first on even batches, bus first on odd ones). Overhead per
+   roll-out = bus - in-process time per roll-out (median of the paired batch differences).
+   A worker holds one roll-out at a time (its credit is 1 slot), so each roll-out pays the
+   whole round trip job -> worker -> result + credit -> learner.
+   How many workers one learner can keep busy on the 3 s task:
+     N = T_3s / c
+   where T_3s is the in-process time of one 3 s roll-out (part 1) and c the learner-side
+   time one roll-out costs. The learner serves the roll-outs one after the other; N
+   workers each return a result every T_3s (plus latency), so they ask N * c seconds of
+   learner work per T_3s; the learner saturates at N = T_3s / c. With c = the measured
+   overhead (bus - in-process wall time), N is a lower bound: that overhead includes the
+   network round trip and the worker's own decode/encode, during which the learner is
+   idle and could serve other workers. With c = this process's CPU time per light
+   roll-out on the bus (learner-side CPU), N is closer to the real limit, and the
+   router's CPU per roll-out gives its own such limit when it shares the machine.
+
+3. Prints a markdown table and writes benchmarks/results/bus_throughput.json; the services'
+   logs go to benchmarks/results/bus_throughput_logs/.
+
+Options: --task PATH, --batches N (24), --batch-size K (10), --rounds R (6), --sigma S
+(0.05), --seed N (0), --light-rollouts N (500), --light-batch K (50), --out PATH.
+"""
+
+from __future__ import annotations
+
+import os
+
+# One BLAS thread per process (inherited by the services and the pool processes).
+for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
+
+import argparse
+import datetime as _dt
+import json
+import multiprocessing as mp
+import platform
+import re
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from importlib.metadata import version
+from pathlib import Path
+
+import msgpack
+import numpy as np
+
+from skillbus.messages import Status
+from skillbus.rollout import rollout
+from skillbus.task import Task, load_task, parse_task
+from skillbus.transport import TransportConfig, keys, open_session
+from skillbus_learner.bus import BusConfig, BusEvaluator
+from skillbus_learner.loop import InProcessEvaluator, imitate, task_demos
+
+ROOT = Path(__file__).resolve().parents[1]
+RESULTS = ROOT / "benchmarks" / "results" / "bus_throughput.json"
+LOGS = ROOT / "benchmarks" / "results" / "bus_throughput_logs"
+TARGET_BUS_OVERHEAD = 0.95  # bus1 / inproc
+TARGET_SCALING = 1.8  # bus2 / bus1
+CLK_TCK = os.sysconf("SC_CLK_TCK")
+
+
+# --------------------------------------------------------------------- machine
+def _run(cmd: list[str]) -> str:
+    try:
+        return subprocess.run(cmd, capture_output=True, text=True, check=False, cwd=ROOT).stdout.strip()
+    except OSError:
+        return ""
+
+
+def machine_info() -> dict:
+    model = ""
+    for line in _run(["lscpu"]).splitlines():
+        if line.startswith("Model name:"):
+            model = line.split(":", 1)[1].strip()
+    return {
+        "cpu": model,
+        "nproc": os.cpu_count(),
+        "platform": platform.platform(),
+        "python": sys.version.split()[0],
+        "date_utc": _run(["date", "-u"]),
+        "commit": _run(["git", "rev-parse", "--short", "HEAD"]),
+        "dirty": bool(_run(["git", "status", "--porcelain", "--untracked-files=no"])),
+        "packages": {p: version(p) for p in ("numpy", "pybullet", "eclipse-zenoh", "msgpack", "skillbus")},
+        "load_average_at_start": list(os.getloadavg()),
+    }
+
+
+def cpu_seconds(pid: int) -> float:
+    """User + system CPU seconds of process ``pid`` (all its threads), from /proc."""
+    with open(f"/proc/{pid}/stat") as f:
+        fields = f.read().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / CLK_TCK
+
+
+def system_busy_seconds() -> float:
+    """CPU seconds all cores spent busy since boot (/proc/stat), summed over cores; no steal."""
+    with open("/proc/stat") as f:
+        v = [int(x) for x in f.readline().split()[1:]]
+    user, nice, system, _idle, _iowait, irq, softirq, _steal = v[:8]
+    return (user + nice + system + irq + softirq) / CLK_TCK
+
+
+def steal_seconds() -> float:
+    """CPU seconds the hypervisor took from this VM's cores since boot (/proc/stat)."""
+    with open("/proc/stat") as f:
+        return int(f.readline().split()[8]) / CLK_TCK
+
+
+# -------------------------------------------------------------------- services
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class Services:
+    """`skillbus router` and `skillbus worker` processes, each in its own process group."""
+
+    def __init__(self, logdir: Path) -> None:
+        self.logdir = logdir
+        self.procs: dict[str, tuple[subprocess.Popen, Path]] = {}
+        self.endpoint = ""
+
+    def start(self, name: str, *args: str, ready: bytes, timeout: float = 60.0) -> subprocess.Popen:
+        log = self.logdir / f"{name}.log"
+        cmd = [sys.executable, "-m", "skillbus.cli", "--log-level", "info", *args]
+        proc = subprocess.Popen(cmd, stdout=open(log, "wb"), stderr=subprocess.STDOUT, cwd=ROOT,
+                                start_new_session=True)
+        self.procs[name] = (proc, log)
+        deadline = time.monotonic() + timeout
+        while ready not in log.read_bytes():
+            if proc.poll() is not None:
+                raise RuntimeError(f"{name} exited with {proc.returncode}:\n{log.read_text()[-2000:]}")
+            if time.monotonic() > deadline:
+                raise RuntimeError(f"{name} not ready after {timeout} s:\n{log.read_text()[-2000:]}")
+            time.sleep(0.05)
+        return proc
+
+    def router(self) -> str:
+        self.endpoint = f"tcp/127.0.0.1:{free_port()}"
+        self.start("router", "router", "--listen", self.endpoint, ready=b"listening")
+        return self.endpoint
+
+    def worker(self, name: str) -> subprocess.Popen:
+        return self.start(name, "worker", "-n", "1", "--connect", self.endpoint, ready=b"serving")
+
+    def pid(self, name: str) -> int:
+        return self.procs[name][0].pid
+
+    def stop(self, name: str, timeout: float = 10.0) -> None:
+        proc, _ = self.procs[name]
+        if proc.poll() is None:
+            try:
+                os.killpg(proc.pid, signal.SIGTERM)
+            except ProcessLookupError:
+                pass
+        try:
+            proc.wait(timeout)
+        except subprocess.TimeoutExpired:
+            pass
+        try:  # whatever is left of the group
+            os.killpg(proc.pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+        proc.wait()
+
+    def cleanup(self) -> None:
+        for name in reversed(list(self.procs)):  # workers before the router
+            self.stop(name)
+
+    def served(self) -> dict[str, int]:
+        """Roll-outs each worker logged when it stopped (warm-ups included)."""
+        out = {}
+        for name, (_, log) in self.procs.items():
+            m = re.findall(rb"stopped after (\d+) roll-outs", log.read_bytes())
+            if m:
+                out[name] = int(m[-1])
+        return out
+
+
+# ------------------------------------------------------------------------ pool
+_POOL_TASK: Task | None = None
+
+
+def _pool_init(source: str, warm_weights: np.ndarray) -> None:
+    global _POOL_TASK
+    _POOL_TASK = parse_task(source, origin="benchmark task")
+    rollout(_POOL_TASK, warm_weights)  # loads the URDF: the simulator is warm
+
+
+def _pool_rollout(weights: np.ndarray) -> np.ndarray:
+    return rollout(_POOL_TASK, weights).cost.per_step
+
+
+# ---------------------------------------------------------------------- timing
+def status_template(run_id: str, task: Task) -> Status:
+    return Status(
+        run_id=run_id, task=task.name, algorithm="benchmark", seed=0, state="starting", update=0, max_updates=0,
+        cost=float("nan"), via_point_error=float("nan"), workers_alive=0, rollouts=0, rollouts_per_second=0.0,
+        redispatched=0, duplicates=0, rejected=0, time=0.0,
+    )
+
+
+class ResultCounter:
+    """Which workers answered, seen by a subscriber of its own (only during warm-ups)."""
+
+    def __init__(self, session, run_id: str) -> None:
+        self.workers: set[str] = set()
+        self._lock = threading.Lock()
+
+        def on_sample(sample) -> None:
+            try:
+                wid = msgpack.unpackb(sample.payload.to_bytes(), raw=False).get("worker_id")
+            except Exception:
+                return
+            with self._lock:
+                self.workers.add(wid)
+
+        self._sub = session.declare_subscriber(keys.result(run_id), on_sample)
+
+    def close(self) -> None:
+        self._sub.undeclare()
+
+
+def light_task_source(source: str) -> str:
+    """The task file text with skill.duration 0.05 s and the via-point at 0.025 s."""
+    out, n = re.subn(r'(?m)^name = "([^"]+)"$', r'name = "\1_light"', source, count=1)
+    assert n == 1, "task name not found"
+    out, n = re.subn(r"(?m)^(duration\s*=\s*)[0-9.eE+-]+\s*$", r"\g<1>0.05", out, count=1)
+    assert n == 1, "skill.duration not found"
+    out, n = re.subn(r"(?m)^(time\s*=\s*)[0-9.eE+-]+\s*$", r"\g<1>0.025", out, count=1)
+    assert n == 1, "via_points time not found"
+    return out
+
+
+def mean_weights(task: Task) -> np.ndarray:
+    return np.asarray(imitate(task, task_demos(task)).mean, dtype=float)
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[1])
+    ap.add_argument("--task", type=Path, default=ROOT / "tasks" / "paper_5_1.toml")
+    ap.add_argument("--batches", type=int, default=24)
+    ap.add_argument("--batch-size", type=int, default=10)
+    ap.add_argument("--rounds", type=int, default=6)
+    ap.add_argument("--sigma", type=float, default=0.05)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--light-rollouts", type=int, default=500)
+    ap.add_argument("--light-batch", type=int, default=50)
+    ap.add_argument("--out", type=Path, default=RESULTS)
+    args = ap.parse_args()
+    if args.batches % args.rounds:
+        ap.error(f"--batches {args.batches} is not a multiple of --rounds {args.rounds}")
+    if args.light_rollouts % args.light_batch:
+        ap.error(f"--light-rollouts {args.light_rollouts} is not a multiple of --light-batch {args.light_batch}")
+
+    # A SIGTERM (or SIGHUP) ends the run through the finally clauses: no service left behind.
+    def _terminate(signum, _frame):
+        raise SystemExit(128 + signum)
+
+    signal.signal(signal.SIGTERM, _terminate)
+    signal.signal(signal.SIGHUP, _terminate)
+
+    info = machine_info()
+    task = load_task(args.task)
+    mean = mean_weights(task)
+    rng = np.random.default_rng(args.seed)
+    K, B, R = args.batch_size, args.batches, args.rounds
+    batches = mean + args.sigma * rng.standard_normal((B, K, mean.size))
+    warm = mean + args.sigma * np.random.default_rng(args.seed + 1000).standard_normal((K, mean.size))
+    per_round = B // R
+    print(f"task {task.name}: {task.n_steps} control steps; {B} batches x {K} roll-outs, {R} rounds; "
+          f"load average {info['load_average_at_start']}", flush=True)
+
+    LOGS.mkdir(parents=True, exist_ok=True)
+    services = Services(LOGS)
+    session = ev = ev_light = counter = None
+    pools: dict[int, mp.pool.Pool] = {}
+    ctx = mp.get_context("spawn")
+    inproc = InProcessEvaluator()
+    costs: dict[str, list[np.ndarray]] = {p: [] for p in ("inproc", "bus1", "bus2", "pool2", "pool1")}
+    extra: dict[str, list] = {p: [] for p in ("inproc", "bus1", "bus2")}  # (via-point error, tracking error)
+    times: dict[str, list[float]] = {p: [] for p in costs}
+    cpu_learner: dict[str, float] = {p: 0.0 for p in costs}
+    cpu_router: dict[str, float] = {p: 0.0 for p in ("bus1", "bus2")}
+    cpu_workers: dict[str, float] = {p: 0.0 for p in ("bus1", "bus2")}
+    warmups: dict[str, int] = {p: 0 for p in costs}
+    cpu_others: dict[str, float] = {p: 0.0 for p in costs}  # busy CPU of processes not ours
+    cpu_steal: dict[str, float] = {p: 0.0 for p in costs}
+    cpu_pool: dict[str, float] = {p: 0.0 for p in ("pool1", "pool2")}
+    round_wall: dict[str, list[float]] = {p: [] for p in costs}
+    ev_counters_timed = {"redispatched": 0, "duplicates": 0, "rejected": 0}
+    try:
+        services.router()
+        services.worker("worker1")
+        session = open_session(TransportConfig(connect=(services.endpoint,)))
+        run_id = f"bench-bus-{os.getpid()}"
+        ev = BusEvaluator(session, run_id, task, BusConfig(), status_template(run_id, task))
+        for n in (2, 1):
+            pools[n] = ctx.Pool(n, initializer=_pool_init, initargs=(task.source, mean))
+
+        # Idle learner: what this process burns with the bus evaluator open and nothing to do.
+        c0, t0 = time.process_time(), time.perf_counter()
+        time.sleep(2.0)
+        idle_cpu_fraction = (time.process_time() - c0) / (time.perf_counter() - t0)
+
+        def bus_warm(n_workers: int) -> int:
+            """Warm-up batches until every live worker has returned a result."""
+            counter = ResultCounter(session, run_id)
+            try:
+                for i in range(1, 11):
+                    ev.evaluate(task, warm)
+                    if len(counter.workers) >= n_workers:
+                        return i
+                raise RuntimeError(f"only {len(counter.workers)} of {n_workers} workers answered in 10 warm-ups")
+            finally:
+                counter.close()
+
+        second: list[str | None] = [None]  # name of the running second worker
+
+        def set_workers(n: int) -> None:
+            if n == 2 and second[0] is None:
+                second[0] = f"worker2_{sum(k.startswith('worker2') for k in services.procs) + 1}"
+                services.worker(second[0])
+            elif n == 1 and second[0] is not None:
+                services.stop(second[0])
+                second[0] = None
+
+        def phase(path: str, rows: np.ndarray) -> None:
+            n_bus = {"bus1": 1, "bus2": 2}.get(path)
+            if n_bus:
+                set_workers(n_bus)
+                warmups[path] += bus_warm(n_bus)
+                before = {k: getattr(ev, k) for k in ev_counters_timed}
+                wpids = [services.pid("worker1")] + ([services.pid(second[0])] if n_bus == 2 else [])
+                r0 = cpu_seconds(services.pid("router"))
+                w0 = sum(cpu_seconds(p) for p in wpids)
+                run = lambda b: ev.evaluate(task, b)  # noqa: E731
+            elif path == "inproc":
+                inproc.evaluate(task, warm)
+                warmups[path] += 1
+                run = lambda b: inproc.evaluate(task, b)  # noqa: E731
+            else:
+                pool = pools[int(path[-1])]
+                pool.map(_pool_rollout, list(warm), chunksize=1)
+                warmups[path] += 1
+                run = lambda b: pool.map(_pool_rollout, list(b), chunksize=1)  # noqa: E731
+            own = [os.getpid()] + [pr.pid for pr, _ in services.procs.values() if pr.poll() is None]
+            own += [w.pid for pl in pools.values() for w in pl._pool]  # noqa: SLF001 (pool processes)
+            o0, s0, st0 = sum(cpu_seconds(p) for p in own), system_busy_seconds(), steal_seconds()
+            ppids = [w.pid for w in pools[int(path[-1])]._pool] if path.startswith("pool") else []  # noqa: SLF001
+            p0 = sum(cpu_seconds(p) for p in ppids)
+            c0 = time.process_time()
+            for b in rows:
+                t = time.perf_counter()
+                out = run(b)
+                times[path].append(time.perf_counter() - t)
+                if path.startswith("pool"):
+                    costs[path].extend(out)
+                else:
+                    costs[path].extend(r.cost.per_step for r in out)
+                    extra[path].extend((r.cost.via_point_error, r.tracking_error) for r in out)
+            cpu_learner[path] += time.process_time() - c0
+            cpu_others[path] += (system_busy_seconds() - s0) - (sum(cpu_seconds(p) for p in own) - o0)
+            cpu_steal[path] += steal_seconds() - st0
+            if ppids:
+                cpu_pool[path] += sum(cpu_seconds(p) for p in ppids) - p0
+            round_wall[path].append(sum(times[path][-len(rows):]))
+            if n_bus:
+                cpu_router[path] += cpu_seconds(services.pid("router")) - r0
+                cpu_workers[path] += sum(cpu_seconds(p) for p in wpids) - w0
+                for k in ev_counters_timed:
+                    ev_counters_timed[k] += getattr(ev, k) - before[k]
+            print(f"  {path:6s} {len(rows) * K:4d} roll-outs in {sum(times[path][-len(rows):]):6.3f} s", flush=True)
+
+        order = ["inproc", "bus1", "bus2", "pool2", "pool1"]
+        for r in range(R):
+            print(f"round {r + 1}/{R}", flush=True)
+            rows = batches[r * per_round:(r + 1) * per_round]
+            for path in order if r % 2 == 0 else order[::-1]:
+                phase(path, rows)
+        ev.close()
+        ev = None
+
+        # --------------------------------------------------------- part 2: light task
+        set_workers(1)
+        light = parse_task(light_task_source(task.source), origin="light task")
+        assert light.via_points[0].time <= light.skill.duration
+        light_mean = mean_weights(light)
+        LK = args.light_batch
+        NL = args.light_rollouts // LK
+        light_batches = light_mean + args.sigma * np.random.default_rng(args.seed + 1).standard_normal(
+            (NL, LK, light_mean.size))
+        light_run = f"bench-light-{os.getpid()}"
+        ev_light = BusEvaluator(session, light_run, light, BusConfig(), status_template(light_run, light))
+        for _ in range(2):  # task fetch by the worker, caches
+            inproc.evaluate(light, light_batches[0])
+            ev_light.evaluate(light, light_batches[0])
+        t_in, t_bus, light_costs_in, light_costs_bus = [], [], [], []
+        cpu_light_bus = 0.0
+        r0 = cpu_seconds(services.pid("router"))
+        w0 = cpu_seconds(services.pid("worker1"))
+        own = [os.getpid(), services.pid("router"), services.pid("worker1")]
+        own += [w.pid for pl in pools.values() for w in pl._pool]  # noqa: SLF001
+        o0, s0, tl0 = sum(cpu_seconds(p) for p in own), system_busy_seconds(), time.perf_counter()
+        for i, b in enumerate(light_batches):
+            for which in (("in", "bus") if i % 2 == 0 else ("bus", "in")):
+                c0, t = time.process_time(), time.perf_counter()
+                if which == "in":
+                    out = inproc.evaluate(light, b)
+                    t_in.append(time.perf_counter() - t)
+                    light_costs_in.extend(r.cost.per_step for r in out)
+                else:
+                    out = ev_light.evaluate(light, b)
+                    t_bus.append(time.perf_counter() - t)
+                    cpu_light_bus += time.process_time() - c0
+                    light_costs_bus.extend(r.cost.per_step for r in out)
+        # the router and worker also idle through the in-process batches: tiny, included
+        cpu_light_router = cpu_seconds(services.pid("router")) - r0
+        cpu_light_worker = cpu_seconds(services.pid("worker1")) - w0
+        light_others_cores = ((system_busy_seconds() - s0) - (sum(cpu_seconds(p) for p in own) - o0)) / (
+            time.perf_counter() - tl0)
+        light_counters = {k: getattr(ev_light, k) for k in ev_counters_timed}
+        ev_light.close()
+        ev_light = None
+    finally:
+        for obj in (ev, ev_light):
+            if obj is not None:
+                try:
+                    obj.close()
+                except Exception as exc:  # cleanup must go on
+                    print(f"closing an evaluator failed: {exc}", file=sys.stderr)
+        for pool in pools.values():
+            pool.terminate()
+            pool.join()
+        if session is not None:
+            session.close()
+        services.cleanup()
+    served = services.served()
+
+    # ------------------------------------------------------------- correctness
+    ref = np.array(costs["inproc"])
+    identical = {}
+    for path in ("bus1", "bus2", "pool2", "pool1"):
+        got = np.array(costs[path])
+        identical[path] = bool(got.shape == ref.shape and got.tobytes() == ref.tobytes())
+    for path in ("bus1", "bus2"):
+        identical[path] = identical[path] and all(
+            a[0].tobytes() == b[0].tobytes() and a[1] == b[1] for a, b in zip(extra["inproc"], extra[path])
+        )
+    li, lb = np.array(light_costs_in), np.array(light_costs_bus)
+    identical["light_bus1"] = bool(li.shape == lb.shape and li.tobytes() == lb.tobytes())
+    print(f"per-step costs bit-identical to in-process: {identical}")
+    assert all(identical.values()), f"results differ between paths: {identical}"
+
+    # ------------------------------------------------------------------ numbers
+    n_total = B * K
+    paths = {}
+    for path in costs:
+        wall = sum(times[path])
+        paths[path] = {
+            "rollouts": n_total,
+            "wall_s": wall,
+            "rollouts_per_s": n_total / wall,
+            "ms_per_rollout": 1e3 * wall / n_total,
+            "batch_wall_s": times[path],
+            "learner_cpu_s": cpu_learner[path],
+            "learner_cpu_fraction_of_wall": cpu_learner[path] / wall,
+            "warmup_batches": warmups[path],
+            "other_processes_cpu_s": cpu_others[path],
+            "other_processes_cores_busy": cpu_others[path] / wall,
+            "steal_cores": cpu_steal[path] / wall,
+            "round_wall_s": round_wall[path],
+        }
+        if path in cpu_pool:
+            paths[path].update({"pool_processes_cpu_s": cpu_pool[path],
+                                "pool_cpu_ms_per_rollout": 1e3 * cpu_pool[path] / n_total})
+        if path in cpu_router:
+            n_w = 1 if path == "bus1" else 2
+            paths[path].update({
+                "router_cpu_s": cpu_router[path],
+                "workers_cpu_s": cpu_workers[path],
+                "cpu_all_processes_fraction_of_cores": (cpu_learner[path] + cpu_router[path] + cpu_workers[path])
+                / (wall * (os.cpu_count() or 1)),
+                "worker_cpu_ms_per_rollout": 1e3 * cpu_workers[path] / n_total,
+                "workers": n_w,
+            })
+    tput = {p: paths[p]["rollouts_per_s"] for p in paths}
+    ratios = {
+        "bus1_over_inproc": tput["bus1"] / tput["inproc"],
+        "bus2_over_bus1": tput["bus2"] / tput["bus1"],
+        "pool2_over_pool1": tput["pool2"] / tput["pool1"],
+        "bus2_over_pool2": tput["bus2"] / tput["pool2"],
+        "pool1_over_inproc": tput["pool1"] / tput["inproc"],
+    }
+    def per_round(a: str, b: str) -> dict:
+        r_ = [rb / ra for ra, rb in zip(round_wall[a], round_wall[b])]  # wall b / wall a = tput a / tput b
+        return {"per_round": r_, "median": float(np.median(r_)), "min": min(r_), "max": max(r_)}
+
+    ratios_per_round = {
+        "bus1_over_inproc": per_round("bus1", "inproc"),
+        "bus2_over_bus1": per_round("bus2", "bus1"),
+        "pool2_over_pool1": per_round("pool2", "pool1"),
+        "bus2_over_pool2": per_round("bus2", "pool2"),
+    }
+    verdict = {
+        "bus_overhead_under_5pct": ratios["bus1_over_inproc"] >= TARGET_BUS_OVERHEAD,
+        "bus2_over_bus1_at_least_1.8": ratios["bus2_over_bus1"] >= TARGET_SCALING,
+    }
+
+    t_in_a, t_bus_a = np.array(t_in) / LK, np.array(t_bus) / LK
+    overhead_s = float(np.median(t_bus_a - t_in_a))
+    t3 = 1.0 / tput["inproc"]
+    n_light = NL * LK
+    learner_cpu_per = cpu_light_bus / n_light
+    router_cpu_per = cpu_light_router / n_light
+    worker_cpu_per = cpu_light_worker / n_light
+    light_res = {
+        "task_n_steps": light.n_steps,
+        "duration_s": light.skill.duration,
+        "via_point_time_s": light.via_points[0].time,
+        "rollouts_each": n_light,
+        "batch_size": LK,
+        "inproc_us_per_rollout_median": 1e6 * float(np.median(t_in_a)),
+        "bus1_us_per_rollout_median": 1e6 * float(np.median(t_bus_a)),
+        "inproc_us_per_rollout_mean": 1e6 * float(t_in_a.mean()),
+        "bus1_us_per_rollout_mean": 1e6 * float(t_bus_a.mean()),
+        "overhead_us_per_rollout": 1e6 * overhead_s,
+        "overhead_us_per_rollout_paired_min_max": [1e6 * float((t_bus_a - t_in_a).min()),
+                                                   1e6 * float((t_bus_a - t_in_a).max())],
+        "learner_cpu_us_per_rollout_bus": 1e6 * learner_cpu_per,
+        "router_cpu_us_per_rollout": 1e6 * router_cpu_per,
+        "worker_cpu_us_per_rollout": 1e6 * worker_cpu_per,
+        "worker_cpu_minus_inproc_us_per_rollout": 1e6 * (worker_cpu_per - float(np.median(t_in_a))),
+        "evaluator_counters": light_counters,
+        "other_processes_cores_busy": light_others_cores,
+        "batch_wall_s_inproc": t_in,
+        "batch_wall_s_bus1": t_bus,
+    }
+    capacity = {
+        "t_3s_rollout_ms": 1e3 * t3,
+        "workers_per_learner_from_overhead": t3 / overhead_s if overhead_s > 0 else float("inf"),
+        "workers_per_learner_from_learner_cpu": t3 / learner_cpu_per if learner_cpu_per > 0 else float("inf"),
+        "workers_per_router_from_router_cpu": t3 / router_cpu_per if router_cpu_per > 0 else float("inf"),
+        "worker_utilisation_3s_one_slot": t3 / (t3 + overhead_s),
+        "formula": "N = T_3s / c: the learner spends c per roll-out, serially; N workers return N results per "
+                   "T_3s, i.e. N*c of learner time per T_3s, which saturates the learner at N = T_3s / c. "
+                   "c = bus - in-process wall time per light roll-out gives a lower bound on N (it includes the "
+                   "round trip, during which the learner waits); c = learner CPU per light roll-out is closer "
+                   "to the real limit.",
+    }
+
+    # ------------------------------------------------------------------- report
+    print()
+    print(f"## Rollout service over Zenoh ({info['date_utc']}, commit {info['commit']}"
+          f"{' + uncommitted changes' if info['dirty'] else ''})")
+    print()
+    print(f"3 s task ({task.n_steps} control steps), {n_total} roll-outs per path ({B} batches x {K}, {R} rounds)")
+    print()
+    print("| path | roll-outs/s | ms/roll-out | learner CPU s (% of wall) | router CPU s | workers CPU s "
+          "| others' CPU (cores) |")
+    print("|---|---:|---:|---:|---:|---:|---:|")
+    names = {"inproc": "in-process", "bus1": "bus, 1 worker", "bus2": "bus, 2 workers",
+             "pool2": "Pool(2, spawn)", "pool1": "Pool(1, spawn)"}
+    for p in ("inproc", "bus1", "bus2", "pool1", "pool2"):
+        d = paths[p]
+        r_ = f"{d['router_cpu_s']:.2f}" if "router_cpu_s" in d else "-"
+        w_ = f"{d['workers_cpu_s']:.2f}" if "workers_cpu_s" in d else "-"
+        print(f"| {names[p]} | {d['rollouts_per_s']:.1f} | {d['ms_per_rollout']:.2f} | "
+              f"{d['learner_cpu_s']:.2f} ({100 * d['learner_cpu_fraction_of_wall']:.0f} %) | {r_} | {w_} | "
+              f"{d['other_processes_cores_busy']:.2f} |")
+    print()
+    def rr(key: str) -> str:
+        d = ratios_per_round[key]
+        return f"{d['median']:.3f} ({d['min']:.3f} - {d['max']:.3f})"
+
+    print("| ratio | all roll-outs | per round: median (min - max) | target |")
+    print("|---|---:|---:|---|")
+    print(f"| bus 1 worker / in-process | {ratios['bus1_over_inproc']:.3f} | {rr('bus1_over_inproc')} "
+          f"| >= {TARGET_BUS_OVERHEAD} ({'met' if verdict['bus_overhead_under_5pct'] else 'NOT met'}) |")
+    print(f"| bus 2 workers / bus 1 worker | {ratios['bus2_over_bus1']:.3f} | {rr('bus2_over_bus1')} "
+          f"| >= {TARGET_SCALING} ({'met' if verdict['bus2_over_bus1_at_least_1.8'] else 'NOT met'}) |")
+    print(f"| Pool 2 / Pool 1 (reference) | {ratios['pool2_over_pool1']:.3f} | {rr('pool2_over_pool1')} | - |")
+    print(f"| bus 2 workers / Pool 2 | {ratios['bus2_over_pool2']:.3f} | {rr('bus2_over_pool2')} | - |")
+    print(f"| Pool 1 / in-process | {ratios['pool1_over_inproc']:.3f} | - | - |")
+    cpu_ms = {"in-process": 1e3 * paths["inproc"]["learner_cpu_s"] / n_total,
+              "bus1 worker": paths["bus1"]["worker_cpu_ms_per_rollout"],
+              "bus2 workers": paths["bus2"]["worker_cpu_ms_per_rollout"],
+              "pool1 process": paths["pool1"]["pool_cpu_ms_per_rollout"],
+              "pool2 processes": paths["pool2"]["pool_cpu_ms_per_rollout"]}
+    print("\nCPU ms per 3 s roll-out in the process that ran it: "
+          + ", ".join(f"{k} {v:.2f}" for k, v in cpu_ms.items()))
+    print("steal (cores) per path: " + ", ".join(f"{p} {paths[p]['steal_cores']:.3f}" for p in paths))
+    print()
+    print(f"idle learner (bus evaluator open, nothing to do): {100 * idle_cpu_fraction:.2f} % of a core")
+    print(f"evaluator counters during the timed batches: {ev_counters_timed}; worker roll-outs (warm-ups "
+          f"included): {served}")
+    print()
+    print(f"light task ({light.n_steps} control steps, {n_light} roll-outs each, batches of {LK}, interleaved):")
+    print()
+    print("| | us/roll-out |")
+    print("|---|---:|")
+    print(f"| in-process (median of batches) | {light_res['inproc_us_per_rollout_median']:.0f} |")
+    print(f"| bus, 1 worker (median of batches) | {light_res['bus1_us_per_rollout_median']:.0f} |")
+    print(f"| overhead = bus - in-process (median of paired batches) | {light_res['overhead_us_per_rollout']:.0f} |")
+    print(f"| learner CPU per bus roll-out | {light_res['learner_cpu_us_per_rollout_bus']:.0f} |")
+    print(f"| router CPU per bus roll-out | {light_res['router_cpu_us_per_rollout']:.0f} |")
+    print(f"| worker CPU per bus roll-out | {light_res['worker_cpu_us_per_rollout']:.0f} |")
+    print(f"\nothers' CPU during the light part: {light_others_cores:.2f} cores busy")
+    print()
+    print(f"workers one learner can keep busy on the 3 s task (T_3s = {capacity['t_3s_rollout_ms']:.2f} ms): "
+          f"T_3s / overhead = {capacity['workers_per_learner_from_overhead']:.0f} (lower bound); "
+          f"T_3s / learner CPU = {capacity['workers_per_learner_from_learner_cpu']:.0f}; "
+          f"router: T_3s / router CPU = {capacity['workers_per_router_from_router_cpu']:.0f}; "
+          f"one worker's utilisation with 1-slot credits = {100 * capacity['worker_utilisation_3s_one_slot']:.1f} %")
+
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    out = {
+        "benchmark": "bus_throughput",
+        "machine": info,
+        "config": {"task": str(args.task), "batches": B, "batch_size": K, "rounds": R, "sigma": args.sigma,
+                   "seed": args.seed, "light_rollouts": n_light, "light_batch": LK, "order": order,
+                   "bus_config": BusConfig().__dict__},
+        "throughput": paths,
+        "ratios": ratios,
+        "ratios_per_round": ratios_per_round,
+        "cpu_ms_per_rollout": cpu_ms,
+        "targets": {"bus1_over_inproc": TARGET_BUS_OVERHEAD, "bus2_over_bus1": TARGET_SCALING},
+        "verdict": verdict,
+        "identical": identical,
+        "idle_learner_cpu_fraction": idle_cpu_fraction,
+        "evaluator_counters_timed": ev_counters_timed,
+        "worker_rollouts_logged": served,
+        "light": light_res,
+        "capacity": capacity,
+        "load_average_at_end": list(os.getloadavg()),
+        "finished_utc": _dt.datetime.now(_dt.timezone.utc).isoformat(),
+    }
+    args.out.write_text(json.dumps(out, indent=2) + "\n")
+    print(f"\nwrote {args.out.relative_to(ROOT) if args.out.is_relative_to(ROOT) else args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
