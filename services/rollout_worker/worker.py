@@ -62,6 +62,10 @@ class WorkerConfig:
         Seconds between credits while idle, so a learner that starts later finds us.
     task_timeout : float
         Seconds to wait for a task file fetched by its digest.
+    slots : int
+        Roll-outs a worker process holds at once: 1 does one at a time; 2 keeps the next
+        job waiting in its queue while it rolls out the current one, which hides the
+        round trip to the learner (docs/benchmarks.md, section 3).
     """
 
     transport: TransportConfig
@@ -70,10 +74,13 @@ class WorkerConfig:
     task_timeout: float = 5.0
     log_level: str = "INFO"
     rerun_connect: str | None = None
+    slots: int = 2
 
     def __post_init__(self) -> None:
         if self.processes < 1:
             raise ValueError(f"-n is {self.processes}, expected at least 1 worker process")
+        if not 1 <= self.slots <= 16:
+            raise ValueError(f"--slots is {self.slots}, expected 1 to 16")
         if not self.credit_interval > 0:
             raise ValueError(f"--credit-interval is {self.credit_interval}, expected > 0 s")
 
@@ -82,6 +89,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("-n", "--processes", type=int, default=os.cpu_count() or 1,
                         help="worker processes to start (default: one per core)")
     parser.add_argument("--credit-interval", type=float, default=0.5, help="seconds between idle credits")
+    parser.add_argument("--slots", type=int, default=2, help="roll-outs held at once per process (default 2: the next one waits while one runs)")
     parser.add_argument("--rerun-connect", metavar="URL", default=None,
                         help="log each roll-out's time to the run's recording in this Rerun viewer")
     add_transport_args(parser)
@@ -90,7 +98,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def config_from_args(args: argparse.Namespace) -> WorkerConfig:
     return WorkerConfig(transport=transport_from_args(args), processes=args.processes,
                         credit_interval=args.credit_interval, log_level=args.log_level.upper(),
-                        rerun_connect=args.rerun_connect)
+                        rerun_connect=args.rerun_connect, slots=args.slots)
 
 
 def new_worker_id() -> str:
@@ -151,7 +159,7 @@ class _Worker:
             log.info("worker %s stopped after %d roll-outs (%d errors)", self.worker_id, self.served, self.errors)
 
     def _credit(self, inbox: queue.Queue) -> None:
-        slots = max(0, 1 - inbox.qsize())
+        slots = max(0, self.cfg.slots - inbox.qsize())
         put(self.session, keys.credit(self.worker_id), encode(Credit(self.worker_id, slots)))
 
     def _handle(self, data: bytes) -> None:
