@@ -103,6 +103,29 @@ def test_kill_9_of_workers_mid_update_loses_nothing(services, task, tmp_path):
     assert meta["bus"]["redispatched"] == lost >= 1
 
 
+def test_a_stalled_worker_is_worked_around_and_its_late_results_ignored(services, task, tmp_path):
+    services.router()
+    a, a_log = services.worker("a", log_level="debug")
+    services.worker("b")
+    out = tmp_path / "run"
+    proc, learner_log = services.learner(TASK, out, "--updates", "7", "--algorithm", "pi2", "--seed", "3",
+                                         "--rollout-timeout", "2")
+    wait_for(lambda: updates_done(out) >= 1, 60, "the first update")
+    wait_for(lambda: _busy(a_log), 20, "worker a to be in a roll-out", interval=0.002)
+    os.kill(a.pid, signal.SIGSTOP)  # a straggler: alive (its token stays) but making no progress
+    try:
+        reached = updates_done(out)
+        wait_for(lambda: updates_done(out) >= reached + 2, 60, "two updates without the stalled worker")
+    finally:
+        os.kill(a.pid, signal.SIGCONT)  # it resumes and delivers its results, now late
+    meta, arrays = finished_run(proc, out, timeout=120)
+    assert np.array_equal(arrays["weights"], reference(task, "pi2", 7, seed=3))
+    text = learner_log.read_text()
+    assert "passed its deadline; sending it again" in text
+    assert meta["bus"]["redispatched"] >= 1
+    assert meta["bus"]["duplicates"] >= 1, "the stalled worker's late results never came back"
+
+
 def test_worker_started_mid_run_receives_work(services, task, tmp_path):
     services.router()
     services.worker("first")
