@@ -104,7 +104,8 @@ def test_cli_learn_writes_a_documented_run_folder(tmp_path):
         capture_output=True, text=True, cwd=tmp_path,
     )
     assert proc.returncode == 0, proc.stderr
-    assert sorted(p.name for p in out.iterdir()) == ["curve.csv", "demos.npz", "result.npz", "run.json", "task.toml"]
+    assert sorted(p.name for p in out.iterdir()) == [
+        "checkpoint.json", "curve.csv", "demos.npz", "recording.rrd", "result.npz", "run.json", "task.toml"]
     meta, arrays = read_run(out)
     assert meta["status"] == "finished" and meta["algorithm"] == "pi2" and meta["seed"] == 1
     assert meta["updates"] == 3 and meta["rollouts"] == 30

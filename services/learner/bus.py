@@ -111,7 +111,9 @@ class BusEvaluator:
         self.inbox: queue.Queue = queue.Queue()
         self.alive: set[str] = set()
         self.slots: dict[str, int] = {}
-        self.batch = 0
+        # Batch numbers start from the clock (microseconds): a learner resumed on the same
+        # run id never mistakes a result meant for its killed predecessor for one of its own.
+        self.batch = time.time_ns() // 1000
         self.rollouts_done = 0
         self.redispatched = 0
         self.duplicates = 0

@@ -107,6 +107,8 @@ def learn(
     max_updates: int | None = None,
     on_update: Callable[[dict, RolloutResult, np.ndarray], None] | None = None,
     keep_mean_execution: bool = False,
+    resume: dict | None = None,
+    on_checkpoint: Callable[[dict], None] | None = None,
 ) -> LearnResult:
     """Learn the task: imitation, then PI2, Bayesian-PI2 or one-shot conditioning.
 
@@ -129,6 +131,12 @@ def learn(
     keep_mean_execution : bool
         Return the executed trajectory of every noise-free roll-out (for live views);
         it changes no result.
+    resume : dict, optional
+        A checkpoint given to ``on_checkpoint`` by an earlier call with the same task,
+        algorithm, seed and demos: learning continues after its last update and ends
+        bit-identical to an uninterrupted run.
+    on_checkpoint : callable, optional
+        Called with a JSON-safe checkpoint after the imitation and after every update.
     """
     evaluator = evaluator or InProcessEvaluator()
     params = task.learner
@@ -143,12 +151,23 @@ def learn(
         algorithm, promp, task.via_points, task.time_grid(), params, np.random.default_rng(seed)
     )
     keep = keep_mean_execution
-    mean_result = evaluator.evaluate(task, learner.weights[None, :], keep_execution=keep)[0]
-    curve = [_row(0, 0, learner.sigma, mean_result, time.perf_counter() - started)]
-    if on_update:
-        on_update(curve[-1], mean_result, np.empty((0, learner.weights.shape[0])))
+    if resume is None:
+        mean_result = evaluator.evaluate(task, learner.weights[None, :], keep_execution=keep)[0]
+        curve = [_row(0, 0, learner.sigma, mean_result, time.perf_counter() - started)]
+        if on_update:
+            on_update(curve[-1], mean_result, np.empty((0, learner.weights.shape[0])))
+        rollouts = 0
+    else:
+        learner.restore(resume["learner"])
+        curve = [dict(row) for row in resume["curve"]]
+        rollouts = int(resume["rollouts"])
+        started -= curve[-1]["wall_time"]  # wall time goes on from the interrupted run
 
-    rollouts = 0
+    def checkpoint() -> None:
+        if on_checkpoint:
+            on_checkpoint({"learner": learner.state(), "curve": curve, "rollouts": rollouts})
+
+    checkpoint()
     stop_reason = "max_updates"
     while not learner.finished:
         # 2. Sample the K perturbed policies of this update.
@@ -165,6 +184,7 @@ def learn(
         curve.append(_row(learner.n_updates, rollouts, sigma_used, mean_result, time.perf_counter() - started))
         if on_update:
             on_update(curve[-1], mean_result, batch)
+        checkpoint()
         # 6. Stop when the cost no longer changes (Algorithm 1, line 7), for stop_window
         #    updates in a row.
         tol, window = params.stop_rel_change, params.stop_window

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
 import datetime as _dt
 import platform
 import sys
@@ -46,6 +47,7 @@ class LearnConfig:
     progress: bool = True
     distributed: bool = False
     demos: str = "simulated"
+    resume: Path | None = None
     rerun: bool = True
     rerun_connect: str | None = None
     rerun_spawn: bool = False
@@ -65,7 +67,9 @@ class LearnConfig:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("task", type=Path, help="task file (TOML), e.g. tasks/paper_5_1.toml")
+    parser.add_argument("task", type=Path, nargs="?", default=None, help="task file (TOML), e.g. tasks/paper_5_1.toml")
+    parser.add_argument("--resume", type=Path, default=None, metavar="RUN",
+                        help="continue an interrupted run folder from its last checkpoint (no TASK)")
     parser.add_argument("--algorithm", choices=ALGORITHMS, default="bayes-pi2")
     parser.add_argument("--seed", type=int, default=0, help="seed of the exploration noise")
     parser.add_argument("--updates", type=int, default=None, help="maximum number of updates (overrides the task)")
@@ -89,8 +93,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def config_from_args(args: argparse.Namespace) -> LearnConfig:
+    if (args.task is None) == (args.resume is None):
+        raise ValueError("give a TASK file to learn, or --resume RUN to continue a run, not both")
     return LearnConfig(
-        task_path=args.task,
+        task_path=args.task or args.resume / "task.toml",
+        resume=args.resume,
         algorithm=args.algorithm,
         seed=args.seed,
         updates=args.updates,
@@ -179,33 +186,62 @@ def _final_arrays(task: Task, result: LearnResult) -> dict[str, np.ndarray]:
     }
 
 
+def _resume(cfg: LearnConfig) -> tuple[LearnConfig, Task, RunWriter, dict, list]:
+    """What an interrupted run folder holds: its config, task, writer, checkpoint, demos."""
+    from skillbus.demos import Demonstration
+
+    out = Path(cfg.resume)
+    writer = RunWriter(out)
+    checkpoint = writer.read_checkpoint()
+    meta = json.loads((out / "run.json").read_text())
+    if meta.get("status") == "finished":
+        raise ValueError(f"{out} is finished; nothing to resume")
+    task = load_task(out / "task.toml")
+    if task.digest() != meta["task_digest"]:
+        raise ValueError(f"{out}/task.toml does not match the run's task digest")
+    with np.load(out / "demos.npz", allow_pickle=False) as data:
+        n = len([k for k in data.files if k.startswith("t_")])
+        demos = [Demonstration(t=data[f"t_{i:03d}"], q=data[f"q_{i:03d}"], source="run folder") for i in range(n)]
+    cfg = dataclasses.replace(cfg, task_path=out / "task.toml", algorithm=meta["algorithm"], seed=meta["seed"],
+                              updates=meta["max_updates"], out=out, demos="simulated")
+    writer.resume(int(checkpoint["curve"][-1]["update"]))
+    return cfg, task, writer, checkpoint, demos
+
+
 def run(cfg: LearnConfig) -> Path:
-    """Learn ``cfg.task_path`` and write its run folder; returns the folder."""
-    task = load_task(cfg.task_path)
-    out = cfg.out or default_run_dir(cfg.runs_root, task.name, cfg.algorithm, cfg.seed)
-    max_updates = cfg.updates or task.learner.max_updates
-    writer = RunWriter(Path(out))
-    writer.start(
-        task.source,
-        {
-            "task": task.name,
-            "task_file": str(cfg.task_path),
-            "task_digest": task.digest(),
-            "algorithm": cfg.algorithm,
-            "seed": cfg.seed,
-            "max_updates": 1 if cfg.algorithm == "conditioning" else max_updates,
-            "started": _dt.datetime.now(_dt.timezone.utc).isoformat(),
-            "host": platform.node(),
-            "versions": _versions(),
-            "demos": cfg.demos,
-        },
-    )
+    """Learn ``cfg.task_path`` (or continue ``cfg.resume``) and write its run folder."""
+    checkpoint = None
+    demos = None
+    if cfg.resume is not None:
+        cfg, task, writer, checkpoint, demos = _resume(cfg)
+        out = cfg.out
+        max_updates = cfg.updates
+        print(f"resuming {out} after update {int(checkpoint['curve'][-1]['update'])}", file=sys.stderr)
+    else:
+        task = load_task(cfg.task_path)
+        out = cfg.out or default_run_dir(cfg.runs_root, task.name, cfg.algorithm, cfg.seed)
+        max_updates = cfg.updates or task.learner.max_updates
+        writer = RunWriter(Path(out))
+        writer.start(
+            task.source,
+            {
+                "task": task.name,
+                "task_file": str(cfg.task_path),
+                "task_digest": task.digest(),
+                "algorithm": cfg.algorithm,
+                "seed": cfg.seed,
+                "max_updates": 1 if cfg.algorithm == "conditioning" else max_updates,
+                "started": _dt.datetime.now(_dt.timezone.utc).isoformat(),
+                "host": platform.node(),
+                "versions": _versions(),
+                "demos": cfg.demos,
+            },
+        )
     session = evaluator = bar = viz = None
     try:
-        demos = None
-        if cfg.distributed or cfg.demos == "recorder":
+        if cfg.distributed or (cfg.demos == "recorder" and demos is None):
             session = open_session(cfg.transport)
-        if cfg.demos == "recorder":
+        if cfg.demos == "recorder" and demos is None:
             from skillbus_recorder.client import fetch_skill_demos
 
             demos = fetch_skill_demos(session, task.skill.name)
@@ -238,14 +274,17 @@ def run(cfg: LearnConfig) -> Path:
                     bar.update(1)
                 bar.set_postfix_str(f"cost {row['cost']:.4g}  via-point error {row['via_point_error']:.2e} rad")
 
-        if viz is not None and demos is None:
+        if demos is None:
             from .loop import task_demos
 
             demos = task_demos(task)
+        if checkpoint is None:
+            writer.write_demos(demos)  # at the start: a resumed run imitates the same demos
         if viz is not None:
             viz.setup(demos)
         result = learn(task, cfg.algorithm, cfg.seed, evaluator=evaluator or InProcessEvaluator(),
-                       demos=demos, max_updates=cfg.updates, on_update=on_update, keep_mean_execution=viz is not None)
+                       demos=demos, max_updates=max_updates, on_update=on_update, keep_mean_execution=viz is not None,
+                       resume=checkpoint, on_checkpoint=writer.checkpoint)
         bus_stats = None
         if evaluator is not None:
             evaluator.publish_status(state="finished")
@@ -263,7 +302,6 @@ def run(cfg: LearnConfig) -> Path:
             session.close()
         if viz is not None:
             viz.close()
-    writer.write_demos(result.demos)
     last = result.curve[-1]
     writer.finish(
         _final_arrays(task, result),

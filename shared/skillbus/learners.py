@@ -167,6 +167,23 @@ class PI2:
     def finished(self) -> bool:
         return self.n_updates >= self.params.max_updates
 
+    def state(self) -> dict:
+        """Everything needed to continue exactly where this learner is (JSON-safe)."""
+        if self._eps is not None:
+            raise RuntimeError("state() between ask() and tell(): the pending batch would be lost")
+        return {"weights": self.weights.tolist(), "sigma": self.sigma, "n_updates": self.n_updates,
+                "rng": self.rng.bit_generator.state}
+
+    def restore(self, state: dict) -> None:
+        """Continue from :meth:`state`: the same next batches, bit for bit."""
+        weights = np.array(state["weights"], dtype=float)
+        if weights.shape != self.weights.shape:
+            raise ValueError(f"checkpoint weights have shape {weights.shape}, expected {self.weights.shape}")
+        self.weights = weights
+        self.sigma = float(state["sigma"])
+        self.n_updates = int(state["n_updates"])
+        self.rng.bit_generator.state = state["rng"]
+
     def _exploration(self) -> np.ndarray:
         """Perturbations eps_k of Eq. 14, shape (K, n_weights)."""
         shape = (self.params.n_rollouts, self.weights.shape[0])
@@ -262,6 +279,13 @@ class Conditioning:
 
     def ask(self) -> np.ndarray:
         return np.empty((0, self.weights.shape[0]))
+
+    def state(self) -> dict:
+        return {"weights": self.weights.tolist(), "n_updates": self.n_updates}
+
+    def restore(self, state: dict) -> None:
+        self.weights = np.array(state["weights"], dtype=float)
+        self.n_updates = int(state["n_updates"])
 
     def tell(self, per_step_costs: np.ndarray) -> np.ndarray:
         self.weights = self.promp.condition(self.via_points).mean.copy()

@@ -5,6 +5,7 @@
     <run>/curve.csv     one row per update: cost of the noise-free mean, its parts, errors
     <run>/result.npz    ProMP, initial and final weights, final executed trajectory
     <run>/demos.npz     the demonstrations the ProMP was learned from
+    <run>/checkpoint.json   the learner's state after the last update (--resume)
 
 curve.csv is appended and flushed after every update, so a run that is stopped keeps
 its curve so far; the other files are written when the run ends, each through a
@@ -81,6 +82,31 @@ class RunWriter:
         self._writer = csv.DictWriter(self._curve, fieldnames=CURVE_COLUMNS)
         self._writer.writeheader()
         self._curve.flush()
+
+    def resume(self, last_update: int) -> dict[str, Any]:
+        """Reopen an interrupted run: keep curve rows up to ``last_update``, append after."""
+        self._meta = json.loads((self.path / "run.json").read_text())
+        with open(self.path / "curve.csv", newline="") as f:
+            rows = [r for r in csv.DictReader(f) if int(r["update"]) <= last_update]
+        self._curve = open(self.path / "curve.csv", "w", newline="")
+        self._writer = csv.DictWriter(self._curve, fieldnames=CURVE_COLUMNS)
+        self._writer.writeheader()
+        self._writer.writerows(rows)
+        self._curve.flush()
+        self._meta["status"] = "running"
+        self._meta["resumed"] = self._meta.get("resumed", 0) + 1
+        _atomic_write(self.path / "run.json", json.dumps(self._meta, indent=2).encode())
+        return self._meta
+
+    def checkpoint(self, state: dict[str, Any]) -> None:
+        """The learner's state after an update, written durably (fsync, atomic rename)."""
+        _atomic_write(self.path / "checkpoint.json", json.dumps(state).encode())
+
+    def read_checkpoint(self) -> dict[str, Any]:
+        path = self.path / "checkpoint.json"
+        if not path.is_file():
+            raise FileNotFoundError(f"{self.path} has no checkpoint.json: nothing to resume")
+        return json.loads(path.read_text())
 
     def add_update(self, row: dict[str, float]) -> None:
         self._writer.writerow({k: (repr(float(row[k])) if k not in ("update", "rollouts") else int(row[k]))
