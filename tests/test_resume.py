@@ -45,7 +45,8 @@ def test_killed_learner_resumes_bit_identical(services, tmp_path, distributed):
     first.wait(10)
     assert json.loads((out / "run.json").read_text())["status"] == "running"
     checkpoint = json.loads((out / "checkpoint.json").read_text())
-    assert 4 <= checkpoint["curve"][-1]["update"] < 10
+    # The kill may land between a row of curve.csv and its checkpoint: resume redoes that row.
+    assert 3 <= checkpoint["curve"][-1]["update"] < 10
 
     again, log = services.start("learn", "--resume", str(out), "--no-progress", *bus, name="again")
     again.wait(120)
