@@ -126,6 +126,25 @@ def test_a_stalled_worker_is_worked_around_and_its_late_results_ignored(services
     assert meta["bus"]["duplicates"] >= 1, "the stalled worker's late results never came back"
 
 
+def test_router_restart_mid_run(services, task, tmp_path):
+    endpoint = services.router()
+    router, _ = services.procs[0]
+    services.worker("workers", n=2)
+    out = tmp_path / "run"
+    proc, log = services.learner(TASK, out, "--updates", "8", "--algorithm", "bayes-pi2", "--seed", "4",
+                                 "--no-rerun")
+    wait_for(lambda: updates_done(out) >= 2, 60, "two updates")
+    os.killpg(router.pid, signal.SIGKILL)
+    router.wait(10)
+    time.sleep(1.0)
+    _, rlog = services.start("router", "--listen", endpoint, name="router2")  # same endpoint
+    wait_for(lambda: b"listening" in rlog.read_bytes(), 20, "the new router")
+    meta, arrays = finished_run(proc, out, timeout=120)
+    assert np.array_equal(arrays["weights"], reference(task, "bayes-pi2", 8, seed=4))
+    text = log.read_text()
+    assert "rollout workers alive again" in text
+
+
 def test_worker_started_mid_run_receives_work(services, task, tmp_path):
     services.router()
     services.worker("first")
