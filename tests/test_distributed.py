@@ -325,3 +325,22 @@ def test_learner_rejects_bad_messages_and_ignores_late_and_duplicate_results(ser
     assert meta["bus"]["rejected"] + meta["bus"]["duplicates"] >= 5 + duplicates + intruders + late - 16
     text = log.read_text()
     assert "rejected a result" in text and "rejected a credit" in text
+
+
+def test_worker_refuses_a_task_beyond_its_limits(services, task, tmp_path):
+    from skillbus.task import parse_task
+
+    endpoint = services.router()
+    services.worker("w")
+    long_task = parse_task(TASK.read_text().replace("duration = 3.0", "duration = 900.0"), origin="long")
+    bus = _Bus(endpoint)
+    try:
+        wid = _worker_id(bus)
+        bus.subscribe(keys.result("limits"))
+        bus.serve_task(long_task)
+        time.sleep(0.3)
+        put(bus.session, keys.job(wid), encode(Job("limits", 1, 0, 0, long_task.digest(), np.zeros(186))))
+        reply = decode(bus.next(timeout=20)[2], Result)
+        assert not reply.ok and "more than this worker accepts" in reply.error
+    finally:
+        bus.close()

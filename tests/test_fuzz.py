@@ -9,11 +9,24 @@ Each decoder has one documented error type, and that is all it may raise:
 
 Any other exception, a call that does not return within ``HANG_SECONDS`` (a watchdog,
 :func:`bounded`, turns a hang into a failure) or a large allocation for a tiny input is
-a bug. The bugs these tests found are pinned by ``xfail(strict=True)`` tests in the
-"known bugs" section of each decoder, with the minimal input as an explicit
-``@example``; the general tests skip exactly those inputs (the ``_known_*`` predicates)
-so that they keep guarding everything else. When a bug is fixed its xfail test passes,
-strict xfail turns that into a failure: then delete the xfail marker and the predicate.
+a bug. The bugs these tests found (all fixed since) are pinned by ``test_regression_*``
+tests, each with its minimal input as an explicit ``@example``:
+
+1. decode: unknown top-level keys of both str and bytes type -> TypeError (sorted()).
+2. decode: an array map with 0 elements and a dimension >= 2**60 -> ValueError (numpy reshape).
+3. parse_task: an integer too large for a float (>= 309 digits) -> OverflowError.
+4. parse_task: an integer of more than 4300 digits anywhere -> ValueError (tomllib).
+5. parse_task: TOML nested a few hundred levels deep -> RecursionError (tomllib).
+6. read_demo_file: JSON nested about 1000 levels deep -> RecursionError.
+7. read_demo_file: a JSON integer of more than 4300 digits -> ValueError.
+8. read_demo_file: an .npz with a corrupted zip header byte -> NotImplementedError / RuntimeError.
+9. read_demo_file: an np.savez_compressed .npz with a corrupted data byte -> zlib.error.
+10. read_demo_file: a tiny .npz declaring a huge array -> allocates it first (MemoryError).
+11. check_demo: finite time stamps whose shift to start at 0 overflows or merges -> a demo
+    with inf or repeated times is returned (a contract violation, not an exception).
+
+A bug found next gets a ``test_regression_*`` test with its minimal input before it is
+fixed.
 """
 
 from __future__ import annotations
@@ -36,7 +49,7 @@ from pathlib import Path
 import msgpack
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, assume, example, given, settings
+from hypothesis import HealthCheck, assume, currently_in_test_context, event, example, given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
@@ -58,6 +71,12 @@ def fuzz(n: int, **kw):
         suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large, HealthCheck.filter_too_much],
         **kw,
     )
+
+
+def note_outcome(what: str) -> None:
+    """Count outcomes in --hypothesis-show-statistics (no-op outside a @given test)."""
+    if currently_in_test_context():
+        event(what)
 
 
 class _Hang(BaseException):
@@ -95,7 +114,9 @@ def decode_contract(data: bytes, expected=None):
         try:
             msg = M.decode(data, expected)
         except MessageError:
+            note_outcome("decode: MessageError")
             return None
+    note_outcome("decode: accepted")
     assert type(msg) in M._TYPES.values()
     return msg
 
@@ -245,31 +266,6 @@ VALID_MESSAGES = st.one_of(
 )
 
 
-# ---- known bugs of decode (see the xfail tests below); the general tests skip them
-def _shape_bug(shape) -> bool:
-    """Bug 2: an array map of 0 elements with a huge other dimension makes numpy's reshape raise ValueError."""
-    if not isinstance(shape, list) or not all(type(s) is int and s >= 0 for s in shape) or 0 not in shape:
-        return False
-    return math.prod(s for s in shape if s) >= 2**60
-
-
-def _known_message_bug(obj) -> bool:
-    """Does this (decoded-from-msgpack) tree hit a known bug of messages.decode?"""
-    if isinstance(obj, dict):
-        if isinstance(obj.get("type"), str) and obj.get("type") in M._TYPES:
-            # Bug 1: unknown top-level keys both str and bytes -> sorted() raises TypeError
-            allowed = {f.name for f in fields(M._TYPES[obj["type"]])} | {"v", "type"}
-            unknown = [k for k in obj if k not in allowed]
-            if any(isinstance(k, str) for k in unknown) and any(isinstance(k, bytes) for k in unknown):
-                return True
-        if set(obj) == {"dtype", "shape", "data"} and _shape_bug(obj["shape"]):
-            return True
-        return any(_known_message_bug(v) for v in obj.values())
-    if isinstance(obj, list):
-        return any(_known_message_bug(v) for v in obj)
-    return False
-
-
 def _paths(obj, prefix=()):
     """Every path (tuple of keys / indices) into a wire tree, the root excluded."""
     items = obj.items() if isinstance(obj, dict) else enumerate(obj) if isinstance(obj, list) else ()
@@ -286,7 +282,8 @@ def _at_path(obj, path):
 
 # ---- properties
 @fuzz(400)
-@given(data=st.binary(max_size=4096), expected=st.none() | st.sampled_from(list(M._TYPES.values())))
+@given(data=st.one_of(st.binary(max_size=4096), st.binary(min_size=1024, max_size=4096)),
+       expected=st.none() | st.sampled_from(list(M._TYPES.values())))
 def test_decode_random_bytes(data, expected):
     decode_contract(data, expected)
 
@@ -393,7 +390,6 @@ def test_decode_valid_message_with_mutated_fields(msg, data):
             del parent[path[-1]]
         else:
             parent[path[-1]] = data.draw(st.one_of(MP_VALUES, deep_values(10)))
-    assume(not _known_message_bug(wire))
     decode_contract(packb(wire))
 
 
@@ -406,7 +402,6 @@ def test_decode_valid_message_with_one_field_of_wrong_type(msg, data):
     old = wire[key]
     new = data.draw(MP_VALUES.filter(lambda v: type(v) is not type(old)))
     wire[key] = new
-    assume(not _known_message_bug(wire))
     out = decode_contract(packb(wire))
     lenient = (
         (isinstance(old, float) and type(new) is int)  # an integer where a float is expected
@@ -459,7 +454,6 @@ def test_decode_bad_array_maps(case, data):
     wire = wire_of(data.draw(strategy))
     arr = data.draw(array_maps())
     _at_path(wire, path[:-1])[path[-1]] = arr
-    assume(not _known_message_bug(wire))
     t0 = time.perf_counter()
     out = decode_contract(packb(wire))
     assert time.perf_counter() - t0 < 1.0
@@ -530,28 +524,21 @@ def test_decode_nonfinite_result_numbers_refused(result, bad, data):
     assert decode_contract(packb(wire)) is None
 
 
-# ---- known bugs of decode
-@pytest.mark.xfail(strict=True, raises=TypeError, reason=(
-    "messages.decode: a message with unknown top-level keys of both str and bytes type raises TypeError "
-    "from sorted() ('<' not supported between 'str' and 'bytes') instead of MessageError"))
+# ---- regressions of decode
 @fuzz(50)
 @example(kind="stream_stop", str_key="", bytes_key=b"")
 @given(kind=st.sampled_from(sorted(M._TYPES)), str_key=st.text(max_size=8), bytes_key=st.binary(max_size=8))
-def test_known_bug_decode_mixed_str_bytes_unknown_keys(kind, str_key, bytes_key):
+def test_regression_decode_mixed_str_bytes_unknown_keys(kind, str_key, bytes_key):
     names = {f.name for f in fields(M._TYPES[kind])} | {"v", "type"}
     assume(str_key not in names)
     # minimal: 84 a1 76 01 a4 74797065 ab 73747265616d5f73746f70 a0 c0 c4 00 c0
     decode_contract(packb({"v": 1, "type": kind, str_key: None, bytes_key: None}))
 
 
-@pytest.mark.xfail(strict=True, raises=ValueError, reason=(
-    "messages.unpack_array: an array map with 0 elements but a huge other dimension (e.g. shape [0, 2**60], "
-    "data b'') passes the element limit (0 elements) and numpy's reshape raises a plain ValueError "
-    "('array is too big' / 'Maximum allowed dimension exceeded') instead of MessageError"))
 @fuzz(50)
 @example(case=2, big=2**60, zero_first=True)
 @given(case=st.sampled_from([2, 4, 6]), big=st.integers(2**60, 2**64 - 1), zero_first=st.booleans())
-def test_known_bug_decode_zero_size_array_with_huge_dimension(case, big, zero_first):
+def test_regression_decode_zero_size_array_with_huge_dimension(case, big, zero_first):
     strategy, path, ndim = _ARRAY_FIELDS[case]
     msg = {2: M.Result("r", 0, 0, 0, "w", True, execution=None),
            4: M.Result("r", 0, 0, 0, "w", True,
@@ -577,7 +564,9 @@ def parse_contract(text: str):
             task = parse_task(text, origin="fuzz.toml")
         except TaskError as exc:
             assert str(exc).startswith("fuzz.toml: "), exc
+            note_outcome("parse_task: TaskError " + ("(TOML)" if "not valid TOML" in str(exc) else "(fields)"))
             return None
+    note_outcome("parse_task: accepted")
     assert isinstance(task, Task)
     return task
 
@@ -615,18 +604,6 @@ TOML_LINES = st.one_of(
 )
 
 
-def _known_task_bug(text: str) -> bool:
-    """Bugs 3-5 (see below): a decimal integer of >= 309 digits, or nesting deeper than ~100."""
-    depth = deepest = 0
-    for ch in text:
-        if ch in "[{":
-            depth += 1
-            deepest = max(deepest, depth)
-        elif ch in "]}":
-            depth = max(depth - 1, 0)
-    return deepest >= 100 or re.search(r"\d{300}", text) is not None
-
-
 def test_task_baseline_parses():
     task = parse_contract(TASK_TEXT)
     assert task is not None and task.name == "paper_5_1"
@@ -636,7 +613,6 @@ def test_task_baseline_parses():
 @given(text=st.one_of(st.text(max_size=2000), st.text(alphabet="[]{}=\"'#.,\n\t 0123456789abcdefinstrulx_-+:TZ",
                                                           max_size=2000)))
 def test_parse_task_random_text(text):
-    assume(not _known_task_bug(text))
     parse_contract(text)
 
 
@@ -646,7 +622,6 @@ def test_parse_task_random_unicode_inserted(text, where):
     lines = list(TASK_LINES)
     lines.insert(where, text)
     doc = "\n".join(lines)
-    assume(not _known_task_bug(doc))
     parse_contract(doc)
 
 
@@ -676,7 +651,6 @@ def task_mutations(draw):
 @fuzz(400)
 @given(text=task_mutations())
 def test_parse_task_mutated_paper_task(text):
-    assume(not _known_task_bug(text))
     task = parse_contract(text)
     if task is not None:  # accepted: then it is self-consistent
         assert task.skill.duration > 0 and len(task.skill.start) == 6 and len(task.via_points) >= 1
@@ -685,43 +659,33 @@ def test_parse_task_mutated_paper_task(text):
         assert len(task.digest()) == 64
 
 
-# ---- known bugs of parse_task
+# ---- regressions of parse_task
 _NUMBER_LINES = [k for k, ln in enumerate(TASK_LINES)
                  if re.match(r"^(duration|demo_variation|ridge|prior_std|time|std|accel|via_point|terminal|"
                              r"control_rate|position_gain|velocity_gain|sigma|sigma_decay|h|control_weight|"
                              r"stop_rel_change) = ", ln)]
 
 
-@pytest.mark.xfail(strict=True, raises=OverflowError, reason=(
-    "task._number: an integer too large for a float (>= 309 digits, e.g. 'duration = 1' + 309 zeros) makes "
-    "math.isfinite raise OverflowError ('int too large to convert to float') instead of TaskError"))
 @fuzz(50)
 @example(line=_NUMBER_LINES[0], digits=309)
 @given(line=st.sampled_from(_NUMBER_LINES), digits=st.integers(309, 4299))
-def test_known_bug_parse_task_integer_too_large_for_float(line, digits):
+def test_regression_parse_task_integer_too_large_for_float(line, digits):
     lines = list(TASK_LINES)
     lines[line] = lines[line].split("=")[0] + "= 1" + "0" * digits
     parse_contract("\n".join(lines))
 
 
-@pytest.mark.xfail(strict=True, raises=ValueError, reason=(
-    "task.parse_task: a decimal integer of more than 4300 digits anywhere in the file makes tomllib raise "
-    "ValueError (Python's int max_str_digits limit), not TOMLDecodeError, so it escapes as ValueError "
-    "instead of TaskError"))
 @fuzz(20)
 @example(digits=4301)
 @given(digits=st.integers(4301, 20_000))
-def test_known_bug_parse_task_integer_with_too_many_digits(digits):
+def test_regression_parse_task_integer_with_too_many_digits(digits):
     parse_contract("x = 1" + "0" * (digits - 1))
 
 
-@pytest.mark.xfail(strict=True, raises=RecursionError, reason=(
-    "task.parse_task: deeply nested TOML arrays / inline tables (a few hundred levels) make tomllib "
-    "raise RecursionError instead of TaskError"))
 @fuzz(20)
-@example(depth=1000, table=False)
+@example(depth=10_000, table=False)
 @given(depth=st.integers(1000, 10_000), table=st.booleans())
-def test_known_bug_parse_task_deep_nesting(depth, table):
+def test_regression_parse_task_deep_nesting(depth, table):
     value = "{a=" * depth + "1" + "}" * depth if table else "[" * depth + "]" * depth
     parse_contract("x = " + value)
 
@@ -755,6 +719,21 @@ np.savez_compressed(_buf, t=BASE_T, q=BASE_Q, units=np.array("rad"))
 BASE_NPZ_COMPRESSED = _buf.getvalue()
 CSV_LINES = BASE_CSV.decode().split("\n")
 LIMITS = joint_limits()
+LOWER, UPPER = LIMITS["lower"], LIMITS["upper"]
+
+
+@st.composite
+def joint_paths(draw, n: int):
+    """(n, 6): a ramp between two poses inside the UR5 limits, plus random noise; or random values."""
+    pose = st.tuples(*[st.floats(float(lo), float(hi)) for lo, hi in zip(LOWER, UPPER)]).map(np.array)
+    a, b = draw(pose), draw(pose)
+    ramp = a + np.linspace(0, 1, n)[:, None] * (b - a)
+    kind = draw(st.sampled_from(["ramp", "noisy", "random", "wide"]))
+    if kind == "ramp":
+        return ramp
+    if kind == "noisy":
+        return ramp + draw(f8_arrays((n, 6), st.floats(-0.05, 0.05)))
+    return draw(f8_arrays((n, 6), st.floats() if kind == "random" else st.floats(-400, 400)))
 
 
 def demo_contract(path: Path, units=None, fmt="auto"):
@@ -764,13 +743,16 @@ def demo_contract(path: Path, units=None, fmt="auto"):
             raw = read_demo_file(path, units=units, fmt=fmt)
         except DemoError as exc:
             assert str(exc).startswith(f"demo '{path.name}' "), exc
+            note_outcome("read_demo_file: DemoError")
             return None, None
         assert isinstance(raw, RawDemo) and raw.t.shape[0] == raw.q.shape[0] and raw.q.shape[1:] == (6,)
         try:
             checked = check_demo(raw)
         except DemoError as exc:
             assert str(exc).startswith(f"demo '{path.name}' "), exc
+            note_outcome("check_demo: DemoError")
             return raw, None
+    note_outcome("check_demo: accepted")
     d = checked.demo
     assert d.t[0] == 0 and np.all(np.diff(d.t) > 0) and np.all(np.isfinite(d.t)) and d.t.size >= 20
     assert np.all(np.isfinite(d.q)) and np.all(d.q >= LIMITS["lower"]) and np.all(d.q <= LIMITS["upper"])
@@ -795,7 +777,7 @@ FMTS = st.sampled_from(["auto", "auto", "ur_rtde", "csv", "json", "npz"])
 
 
 @fuzz(400)
-@given(data=st.binary(max_size=4096), ext=EXTS)
+@given(data=st.one_of(st.binary(max_size=4096), st.binary(min_size=1024, max_size=4096)), ext=EXTS)
 def test_demo_random_bytes(fuzz_dir, data, ext):
     demo_contract(write(fuzz_dir, "random" + ext, data))
 
@@ -815,11 +797,14 @@ def test_demo_csv_truncated(fuzz_dir, cut, units):
     if raw is not None:  # a prefix: every row but the (possibly cut) last one is the original's
         n = raw.t.shape[0]
         assert n <= BASE_T.size
-        assert np.array_equal(raw.t[:-1], BASE_T[: max(n - 1, 0)]) and np.array_equal(raw.q[:-1], BASE_Q[: max(n - 1, 0)])
+        head = max(n - 1, 0)
+        assert np.array_equal(raw.t[:-1], BASE_T[:head]) and np.array_equal(raw.q[:-1], BASE_Q[:head])
 
 
 @fuzz(300)
-@given(flips=st.lists(st.tuples(st.integers(0, len(BASE_CSV) - 1), st.integers(0, 255)), min_size=1, max_size=10),
+@given(flips=st.lists(st.tuples(st.integers(0, len(BASE_CSV) - 1),
+                                st.integers(0, 255) | st.sampled_from(b"0123456789.-+eE, \t\n#")),
+                      min_size=1, max_size=10),
        units=UNITS)
 def test_demo_csv_byte_flips(fuzz_dir, flips, units):
     data = bytearray(BASE_CSV)
@@ -853,10 +838,13 @@ def test_demo_csv_inserted_lines(fuzz_dir, inserts, units):
     demo_contract(write(fuzz_dir, "ins.csv", "\n".join(lines).encode("utf-8", "surrogatepass")), units=units)
 
 
+# a comment: one line, no NUL (a NUL byte anywhere makes the file binary, refused by design)
+_COMMENTS = st.text(max_size=40).map(lambda s: "#" + s.replace("\n", " ").replace("\x00", ""))
+
+
 @fuzz(100)
 @given(inserts=st.lists(st.tuples(st.integers(2, len(CSV_LINES)),
-                                  st.one_of(st.text(max_size=40).map(lambda s: "#" + s.replace("\n", " ").replace("\x00", "")),  # NUL: binary
-                                            st.sampled_from(["", " ", "\t", "\u3000", "\r"]))),
+                                  _COMMENTS | st.sampled_from(["", " ", "\t", "\u3000", "\r"])),
                         min_size=1, max_size=5))
 def test_demo_csv_comment_and_blank_lines_after_header_change_nothing(fuzz_dir, inserts):
     lines = list(CSV_LINES)
@@ -873,7 +861,7 @@ JSON_VALUES = st.recursive(
     lambda ch: st.lists(ch, max_size=8) | st.dictionaries(st.text(max_size=8), ch, max_size=5),
     max_leaves=30,
 )
-BASE_DOC = json.loads(BASE_JSON)
+JSON_NUMBERS = st.one_of(st.floats(), st.floats(-7, 7), st.integers(-10, 10), st.sampled_from([10**400, 2**64]))
 
 
 @st.composite
@@ -890,7 +878,7 @@ def json_mutations(draw):
         elif op in ("t_item", "cut_t") and isinstance(doc.get("t"), list) and doc["t"]:
             i = draw(st.integers(0, len(doc["t"]) - 1))
             if op == "t_item":
-                doc["t"][i] = draw(JSON_VALUES)
+                doc["t"][i] = draw(JSON_NUMBERS | JSON_VALUES)
             else:
                 del doc["t"][i:]
         elif op in ("q_row", "q_item", "cut_q") and isinstance(doc.get("q"), list) and doc["q"]:
@@ -900,7 +888,7 @@ def json_mutations(draw):
             elif op == "cut_q":
                 del doc["q"][i:]
             elif isinstance(doc["q"][i], list) and doc["q"][i]:
-                doc["q"][i][draw(st.integers(0, len(doc["q"][i]) - 1))] = draw(JSON_VALUES)
+                doc["q"][i][draw(st.integers(0, len(doc["q"][i]) - 1))] = draw(JSON_NUMBERS | JSON_VALUES)
     return json.dumps(doc).encode()
 
 
@@ -934,24 +922,24 @@ def _astype(a: np.ndarray, dtype: str) -> np.ndarray:
 
 @st.composite
 def npz_archives(draw):
-    n = draw(st.integers(0, 40))
+    n = draw(st.integers(0, 60))
     arrays = {}
     if draw(st.integers(0, 9)):
         t = np.sort(draw(f8_arrays((n,), st.floats(-10, 10)))) if draw(st.booleans()) else np.linspace(0, 1, n)
         arrays["t"] = _astype(t, draw(NPZ_DTYPES)) if draw(st.integers(0, 3)) == 0 else t
     if draw(st.integers(0, 9)):
-        rows = n if draw(st.integers(0, 4)) else draw(st.integers(0, 40))
-        q = draw(f8_arrays((rows, 6), st.floats(-7, 7) | st.floats()))
+        rows = n if draw(st.integers(0, 4)) else draw(st.integers(0, 60))
+        q = draw(joint_paths(rows))
         arrays["q"] = _astype(q, draw(NPZ_DTYPES)) if draw(st.integers(0, 3)) == 0 else q
     if draw(st.booleans()):
         arrays["units"] = draw(st.one_of(
             st.sampled_from(["rad", "deg", "Rad", ""]).map(np.array),
             st.sampled_from([b"rad", b"deg", b"\xff"]).map(np.array),
             st.just(np.array(["rad"])), st.just(np.array(1.0)), st.text(max_size=5).map(np.array)))
-    for _ in range(draw(st.integers(0, 2))):  # odd arrays, odd shapes, odd names
+    for _ in range(draw(st.integers(0, 2)) if draw(st.integers(0, 3)) == 0 else 0):  # odd arrays / shapes / names
         arrays[draw(st.sampled_from(["t", "q", "units", "x", "T", "q.npy"]))] = draw(
             hnp.arrays(draw(NPZ_DTYPES), hnp.array_shapes(min_dims=0, max_dims=3, min_side=0, max_side=7)))
-    if draw(st.integers(0, 9)) == 0:  # an object array: needs pickle to load, which the reader refuses
+    if draw(st.integers(0, 19)) == 0:  # an object array: needs pickle to load, which the reader refuses
         arrays[draw(st.sampled_from(["t", "q"]))] = np.array([None, 1], dtype=object)
     buf = io.BytesIO()
     (np.savez_compressed if draw(st.booleans()) else np.savez)(buf, **arrays)
@@ -971,26 +959,19 @@ def test_demo_npz_truncated(fuzz_dir, compressed, frac):
     demo_contract(write(fuzz_dir, "cut.npz", base[: int(frac * len(base))]))
 
 
-# ---- known bugs of read_demo_file
-@pytest.mark.xfail(strict=True, raises=RecursionError, reason=(
-    "demo_io._read_json: a .json file nesting arrays deeper than the interpreter's recursion limit "
-    "(e.g. 100000 '[' then 100000 ']') makes json.loads raise RecursionError, which is not caught "
-    "(only JSONDecodeError is), instead of DemoError"))
+# ---- regressions of read_demo_file
 @fuzz(20)
 @example(depth=100_000, obj=False)
 @given(depth=st.integers(1000, 200_000), obj=st.booleans())
-def test_known_bug_demo_json_deep_nesting(fuzz_dir, depth, obj):
+def test_regression_demo_json_deep_nesting(fuzz_dir, depth, obj):
     data = b'{"a":' * depth + b"0" + b"}" * depth if obj else b"[" * depth + b"]" * depth
     demo_contract(write(fuzz_dir, "deep.json", data))
 
 
-@pytest.mark.xfail(strict=True, raises=ValueError, reason=(
-    "demo_io._read_json: a JSON integer of more than 4300 digits makes json.loads raise a plain ValueError "
-    "(Python's int max_str_digits limit), not JSONDecodeError, so it escapes instead of DemoError"))
 @fuzz(20)
 @example(digits=4301, in_document=False)
 @given(digits=st.integers(4301, 20_000), in_document=st.booleans())
-def test_known_bug_demo_json_integer_with_too_many_digits(fuzz_dir, digits, in_document):
+def test_regression_demo_json_integer_with_too_many_digits(fuzz_dir, digits, in_document):
     number = b"1" + b"0" * (digits - 1)
     data = BASE_JSON.replace(b'"t": [0.0', b'"t": [' + number, 1) if in_document else number
     demo_contract(write(fuzz_dir, "bigint.json", data))
@@ -1000,22 +981,34 @@ def _central_directory(data: bytes) -> int:
     return data.find(b"PK\x01\x02")
 
 
-@pytest.mark.xfail(strict=True, raises=(NotImplementedError, zlib.error), reason=(
-    "demo_io._read_npz: a corrupted .npz (one flipped byte in a zip header, or in the deflate stream of an "
-    "np.savez_compressed archive) makes zipfile raise NotImplementedError ('That compression method is not "
-    "supported', 'zip file version ...', 'strong encryption') or zlib.error ('Error -3 while decompressing "
-    "data'), neither caught, instead of DemoError"))
-@fuzz(300)
-@example(compressed=False, flips=[(_central_directory(BASE_NPZ) + 10, 99)])  # compression method 99
-@example(compressed=True, flips=[(200, 0)])
-@given(compressed=st.booleans(),
-       flips=st.lists(st.tuples(st.integers(0, len(BASE_NPZ_COMPRESSED) - 1), st.integers(0, 255)),
-                      min_size=1, max_size=3))
-def test_known_bug_demo_npz_byte_flips(fuzz_dir, compressed, flips):
-    data = bytearray(BASE_NPZ_COMPRESSED if compressed else BASE_NPZ)
+def _flipped(base: bytes, flips) -> bytes:
+    data = bytearray(base)
     for pos, value in flips:
         data[pos % len(data)] = value
-    demo_contract(write(fuzz_dir, "flip.npz", bytes(data)))
+    return bytes(data)
+
+
+_FLIPS = st.lists(st.tuples(st.integers(0, len(BASE_NPZ) - 1), st.integers(0, 255)), min_size=1, max_size=3)
+# positions in the zip structures of the stored archive: local headers (start of each member), central directory
+_HEADER_POSITIONS = st.one_of(
+    st.integers(0, 63),
+    st.integers(BASE_NPZ.find(b"PK\x03\x04", 4), BASE_NPZ.find(b"PK\x03\x04", 4) + 63),
+    st.integers(_central_directory(BASE_NPZ), len(BASE_NPZ) - 1),
+)
+
+
+@fuzz(300)
+@example(flips=[(_central_directory(BASE_NPZ) + 10, 99)])  # compression method 99 in t.npy's entry
+@given(flips=st.lists(st.tuples(_HEADER_POSITIONS, st.integers(0, 255)), min_size=1, max_size=3))
+def test_regression_demo_npz_byte_flips_in_zip_headers(fuzz_dir, flips):
+    demo_contract(write(fuzz_dir, "flip.npz", _flipped(BASE_NPZ, flips)))
+
+
+@fuzz(300)
+@example(flips=[(55, 0)])  # byte 55: the first byte of t.npy's deflate stream
+@given(flips=_FLIPS)
+def test_regression_demo_npz_byte_flips_in_compressed_data(fuzz_dir, flips):
+    demo_contract(write(fuzz_dir, "flip.npz", _flipped(BASE_NPZ_COMPRESSED, flips)))
 
 
 def _npy_declaring(shape: tuple[int, ...]) -> bytes:
@@ -1039,14 +1032,10 @@ def _npz_declaring(count: int, name: str = "t") -> bytes:
     return buf.getvalue()
 
 
-@pytest.mark.xfail(strict=True, raises=(MemoryError, AssertionError), reason=(
-    "demo_io._read_npz: a ~200-byte .npz whose t.npy header declares a huge shape (e.g. (10**12,)) makes "
-    "numpy allocate the whole array before reading any data: MemoryError ('Unable to allocate 7.28 TiB') "
-    "instead of DemoError, and unbounded memory for shapes that fit"))
 @fuzz(20)
 @example(count=10**12, name="t")
 @given(count=st.integers(10**11, 10**15), name=st.sampled_from(["t", "q"]))
-def test_known_bug_demo_npz_huge_declared_shape(fuzz_dir, count, name):
+def test_regression_demo_npz_huge_declared_shape(fuzz_dir, count, name):
     path = write(fuzz_dir, "huge.npz", _npz_declaring(count, name))
     tracemalloc.start()
     try:
@@ -1064,15 +1053,53 @@ def test_check_demo_random_raw(n, units, data):
     t = data.draw(st.one_of(
         f8_arrays((n,), st.floats()),
         st.just(np.arange(n) / 125.0),
+        st.floats(1e-6, 1e6).map(lambda k: np.arange(n) * k),
         f8_arrays((n,), st.floats(-1e308, 1e308)).map(np.sort),
-        f8_arrays((n,), st.sampled_from([0.0, 0.004, 0.008, 1.0, 5e-324])).map(np.cumsum),
+        f8_arrays((n,), st.sampled_from([0.0, 0.004, 0.008, 0.1, 1.0, 5e-324])).map(np.cumsum),
     ))
-    q = data.draw(st.one_of(f8_arrays((n, 6), st.floats()), f8_arrays((n, 6), st.floats(-7, 7)),
-                            f8_arrays((n, 6), st.floats(-400, 400))))
+    q = data.draw(joint_paths(n))
+    if units == "deg":
+        q = np.rad2deg(q)
     raw = RawDemo(t=t, q=q, units=units, source="raw", fmt="stream")
     with bounded("check_demo"):
         try:
             checked = check_demo(raw)
-        except DemoError:
+        except DemoError as exc:
+            assert str(exc).startswith("demo 'raw' "), exc
+            note_outcome("check_demo: DemoError")
             return
-    assert checked.demo.t[0] == 0 and np.all(np.diff(checked.demo.t) > 0)
+    note_outcome("check_demo: accepted")
+    d = checked.demo
+    assert d.t[0] == 0 and np.all(np.diff(d.t) > 0) and np.all(np.isfinite(d.t)) and d.t.size >= 20
+    assert d.duration >= 0.5 and np.all(d.q >= LOWER) and np.all(d.q <= UPPER)
+    assert np.ptp(d.q, axis=0).max() >= 0.02
+
+
+def _moving(n: int) -> np.ndarray:
+    return START + np.linspace(0, 1, n)[:, None] * (GOAL - START)
+
+
+@fuzz(50)
+@example(first=-1e308, last=1e308)
+@given(first=st.floats(-1.7e308, -1e308), last=st.floats(1e308, 1.7e308))
+def test_regression_check_demo_time_span_overflows_to_inf(first, last):
+    t = np.concatenate([[first], np.linspace(0, last, 29)])
+    try:  # refused with a clear error, or accepted with finite, strictly increasing times
+        checked = check_demo(RawDemo(t=t, q=_moving(30), units="rad", source="raw", fmt="stream"))
+    except DemoError as exc:
+        assert str(exc).startswith("demo 'raw' "), exc
+        return
+    assert np.all(np.isfinite(checked.demo.t)), checked.demo.t
+
+
+@fuzz(50)
+@example(first=-1e20, step=1e-12)
+@given(first=st.floats(-1e300, -1e17), step=st.floats(1e-12, 1e-3))
+def test_regression_check_demo_time_shift_merges_time_stamps(first, step):
+    t = np.concatenate([[first], 1.0 + np.arange(29) * step])
+    try:  # refused with a clear error, or accepted with finite, strictly increasing times
+        checked = check_demo(RawDemo(t=t, q=_moving(30), units="rad", source="raw", fmt="stream"))
+    except DemoError as exc:
+        assert str(exc).startswith("demo 'raw' "), exc
+        return
+    assert np.all(np.diff(checked.demo.t) > 0), checked.demo.t

@@ -31,7 +31,7 @@ from dataclasses import dataclass
 import msgpack
 import numpy as np
 
-from skillbus.messages import Credit, Job, MessageError, Result, TaskBlob, decode, encode
+from skillbus.messages import LIMITS, Credit, Job, MessageError, Result, TaskBlob, decode, encode
 from skillbus.rollout import rollout
 from skillbus.task import Task, TaskError, parse_task
 from skillbus.transport import (
@@ -47,6 +47,10 @@ from skillbus.transport import (
 __all__ = ["WorkerConfig", "add_arguments", "config_from_args", "run", "serve"]
 
 log = logging.getLogger("skillbus.worker")
+
+#: Jobs waiting in a worker's queue beyond which it refuses new ones (a learner never sends
+#: more than the worker's credit, so only a flood or a confused peer gets there).
+MAX_BACKLOG = 64
 
 
 @dataclass(frozen=True)
@@ -148,7 +152,7 @@ class _Worker:
                 except queue.Empty:
                     self._credit(inbox)
                     continue
-                self._handle(data)
+                self._handle(data, backlog=inbox.qsize())
                 self._credit(inbox)
             sub.undeclare()
             token.undeclare()
@@ -162,7 +166,7 @@ class _Worker:
         slots = max(0, self.cfg.slots - inbox.qsize())
         put(self.session, keys.credit(self.worker_id), encode(Credit(self.worker_id, slots)))
 
-    def _handle(self, data: bytes) -> None:
+    def _handle(self, data: bytes, backlog: int = 0) -> None:
         try:
             job = decode(data, Job)
         except MessageError as exc:
@@ -171,6 +175,11 @@ class _Worker:
             target = _error_target(data)
             if target is not None:
                 self._reply_error(*target, f"job rejected: {exc}")
+            return
+        if backlog > MAX_BACKLOG:  # a flood on our key: refuse, the learner sends it elsewhere
+            self.errors += 1
+            self._reply_error(job.run_id, job.batch, job.index, job.attempt,
+                              f"worker overloaded: {backlog} jobs waiting, more than {MAX_BACKLOG}")
             return
         try:
             task = self._task(job.task_digest)
@@ -226,6 +235,10 @@ class _Worker:
         task = parse_task(blob.source, origin=f"task {digest[:12]}")
         if task.digest() != digest:
             raise TaskError(f"task fetched for {digest[:12]} has digest {task.digest()[:12]}")
+        steps = task.n_steps * task.sim.physics_substeps
+        if task.n_steps > LIMITS.max_steps or steps > 4 * LIMITS.max_steps:
+            raise TaskError(f"task {task.name} has {task.n_steps} control steps ({steps} physics steps), more than "
+                            f"this worker accepts ({LIMITS.max_steps} and {4 * LIMITS.max_steps})")
         self.tasks[digest] = task
         while len(self.tasks) > 16:
             self.tasks.popitem(last=False)

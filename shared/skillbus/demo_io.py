@@ -40,6 +40,7 @@ import os
 import re
 import tempfile
 import zipfile
+import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Sequence
@@ -453,6 +454,10 @@ def _read_json(text: str, source: str, units: str | None) -> RawDemo:
         data = json.loads(text)
     except json.JSONDecodeError as exc:
         raise _error(source, f"is not valid JSON: {exc.msg} at line {exc.lineno}, column {exc.colno}") from None
+    except RecursionError:
+        raise _error(source, "nests JSON arrays or objects too deeply, expected the flat skillbus-demo layout") from None
+    except ValueError as exc:  # e.g. an integer of more digits than Python converts
+        raise _error(source, f"is not usable JSON ({exc})") from None
     layout = "an object with fields " + ", ".join(_JSON_REQUIRED) + " (and optionally meta)"
     if not isinstance(data, dict):
         raise _error(source, f"holds a JSON {type(data).__name__}, expected {layout}")
@@ -506,15 +511,47 @@ def _read_json(text: str, source: str, units: str | None) -> RawDemo:
     return RawDemo(t=t_arr, q=q_arr, units=chosen, source=source, fmt="json", meta=dict(meta))
 
 
+# What a corrupt zip or .npy member can raise while numpy reads it.
+_ZIP_ERRORS = (ValueError, OSError, EOFError, zipfile.BadZipFile, NotImplementedError, zlib.error, RuntimeError,
+               KeyError, MemoryError, SyntaxError)
+
+
+def _check_npz_headers(data: bytes, source: str, expected: str) -> None:
+    """Refuse members whose .npy header declares more data than the member holds.
+
+    numpy allocates the declared shape before reading; a 200-byte file may declare
+    terabytes. The uncompressed size in the zip directory bounds what can be real.
+    """
+    try:
+        with zipfile.ZipFile(io.BytesIO(data)) as archive:
+            for info in archive.infolist():
+                with archive.open(info) as member:
+                    version = np.lib.format.read_magic(member)
+                    header = (np.lib.format.read_array_header_1_0 if version == (1, 0)
+                              else np.lib.format.read_array_header_2_0)(member)
+                shape, _, dtype = header
+                if dtype.hasobject:
+                    continue  # refused when loaded: allow_pickle=False
+                declared = math.prod(shape) * dtype.itemsize
+                if declared > info.file_size or math.prod(shape) > 6 * DemoLimits().max_samples:
+                    raise _error(source, f"array '{info.filename}' declares shape {shape} ({declared} bytes) but the "
+                                         f"archive holds {info.file_size} bytes for it; {expected}")
+    except DemoError:
+        raise
+    except Exception as exc:  # a corrupt archive or .npy header, whatever the parser raises (even SyntaxError)
+        raise _error(source, f"is not a numpy .npz archive ({type(exc).__name__}: {exc}); {expected}") from None
+
+
 def _read_npz(data: bytes, source: str, units: str | None) -> RawDemo:
     expected = "expected an .npz archive with arrays t (n,) and q (n, 6) and optionally units"
     if data.startswith(b"\x93NUMPY"):
         raise _error(source, f"is a single .npy array, not an .npz archive; {expected}")
     if not data.startswith(b"PK"):
         raise _error(source, f"is not a numpy .npz archive (no zip signature); {expected}")
+    _check_npz_headers(data, source, expected)
     try:
         archive = np.load(io.BytesIO(data), allow_pickle=False)
-    except (ValueError, OSError, EOFError, zipfile.BadZipFile) as exc:
+    except _ZIP_ERRORS as exc:
         raise _error(source, f"is not a numpy .npz archive ({exc}); {expected}") from None
     with archive:
         names = list(archive.files)
@@ -530,7 +567,7 @@ def _read_npz(data: bytes, source: str, units: str | None) -> RawDemo:
                 raise _error(source, f"has no array '{key}' (it holds {have}); {expected}")
             try:
                 arrays[key] = archive[key]
-            except (ValueError, OSError, EOFError, zipfile.BadZipFile) as exc:
+            except _ZIP_ERRORS as exc:
                 raise _error(source, f"array '{key}' cannot be loaded ({exc}); {expected}") from None
     t, q = arrays["t"], arrays["q"]
     for key, arr in (("t", t), ("q", q)):
@@ -666,9 +703,16 @@ def check_demo(raw: RawDemo, limits: DemoLimits = DemoLimits()) -> CheckedDemo:
             f"{span} of {JOINT_NAMES[j]}",
         )
 
-    # 4. repeated time stamps: keep the first sample of each time
+    # 4. repeated time stamps: keep the first sample of each time. Judged on the times
+    #    shifted to start at 0, which is what the learner gets: two stamps distinct as
+    #    recorded can become one after the shift.
+    with np.errstate(over="ignore"):
+        ts = t - t[0]
+    if not np.all(np.isfinite(ts)):
+        raise _error(src, f"time stamps run from {float(t[0])!r} to {float(t[-1])!r} s, a span a float cannot "
+                          "hold; expected seconds")
     warnings = []
-    repeats = np.flatnonzero(dt == 0) + 1
+    repeats = np.flatnonzero(np.diff(ts) == 0) + 1
     keep = np.ones(n, dtype=bool)
     keep[repeats] = False
     if repeats.size:
@@ -679,7 +723,7 @@ def check_demo(raw: RawDemo, limits: DemoLimits = DemoLimits()) -> CheckedDemo:
             f"{'them' if repeats.size > 1 else 'it'}, keeping the first sample of each time"
         )
     kept = np.flatnonzero(keep)
-    t_kept = t[kept]
+    t_kept = ts[kept]
     q_kept = q[kept]
 
     # 5. long enough, and moving
@@ -725,7 +769,7 @@ def check_demo(raw: RawDemo, limits: DemoLimits = DemoLimits()) -> CheckedDemo:
         meta={
             "fmt": raw.fmt,
             "units": raw.units,
-            "t0": float(t_kept[0]),
+            "t0": float(t[0]),
             "n_repeated": int(repeats.size),
             "n_gaps": int(gaps.size),
         },

@@ -83,7 +83,7 @@ def unpack_array(obj: Any, name: str, ndim: int, max_elements: int, finite: bool
     ):
         raise MessageError(f"field '{name}' has shape {shape!r}, expected {ndim} non-negative integers")
     n = math.prod(shape)
-    if n > max_elements:
+    if n > max_elements or any(s > max_elements for s in shape):
         raise MessageError(f"field '{name}' has {n} elements, more than the limit of {max_elements}")
     data = obj["data"]
     if not isinstance(data, bytes) or len(data) != 8 * n:
@@ -578,7 +578,7 @@ def decode(data: bytes, expected: type | tuple[type, ...] | None = None):
         if cls not in allowed:
             raise MessageError(f"message type {kind!r}, expected {', '.join(c.TYPE for c in allowed)}")
     allowed_keys = {f.name for f in fields(cls)} | {"v", "type"}
-    unknown = sorted(k for k in obj if k not in allowed_keys)
+    unknown = sorted(repr(k) for k in obj if k not in allowed_keys)
     if unknown:
-        raise MessageError(f"unknown field '{unknown[0]}' in a {kind} message")
+        raise MessageError(f"unknown field {unknown[0]} in a {kind} message")
     return cls.from_wire(obj)

@@ -134,6 +134,10 @@ def parse_task(text: str, origin: str = "<task>") -> Task:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise TaskError(f"{origin}: not valid TOML: {exc}") from exc
+    except RecursionError:
+        raise TaskError(f"{origin}: arrays or tables nested too deeply, expected the task layout of docs/tasks.md") from None
+    except ValueError as exc:  # e.g. an integer of more digits than Python converts
+        raise TaskError(f"{origin}: not usable TOML ({exc})") from None
     try:
         return _build(data, text)
     except TaskError as exc:
@@ -156,8 +160,12 @@ def _check_keys(table: Any, name: str, allowed: set[str]) -> dict:
 def _number(value: Any, name: str) -> float:
     if isinstance(value, bool) or not isinstance(value, (int, float)):
         _fail(f"{name} is {value!r}, expected a number")
-    if not math.isfinite(value):
-        _fail(f"{name} is {value!r}, expected a finite number")
+    try:
+        finite = math.isfinite(value)
+    except OverflowError:  # an integer too large for a float
+        finite = False
+    if not finite:
+        _fail(f"{name} is {str(value)[:40]}, expected a finite number")
     return float(value)
 
 
