@@ -332,7 +332,9 @@ def test_worker_refuses_a_task_beyond_its_limits(services, task, tmp_path):
 
     endpoint = services.router()
     services.worker("w")
-    long_task = parse_task(TASK.read_text().replace("duration = 3.0", "duration = 900.0"), origin="long")
+    # The longest skill a task may have (600 s), simulated with 8 physics steps per control step.
+    long_task = parse_task(TASK.read_text().replace("duration = 3.0", "duration = 600.0")
+                           .replace("physics_substeps = 4", "physics_substeps = 8"), origin="long")
     bus = _Bus(endpoint)
     try:
         wid = _worker_id(bus)

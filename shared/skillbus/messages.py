@@ -47,7 +47,7 @@ class Limits:
 
     max_message_bytes: int = 16 * 1024 * 1024
     max_weights: int = 6 * 1000  # 1000 bases per joint
-    max_steps: int = 125 * 600  # 10 minutes at 125 Hz
+    max_steps: int = 125 * 600 + 1  # 10 minutes at 125 Hz, both ends included
     max_task_bytes: int = 64 * 1024
     max_string: int = 512
     max_demo_samples: int = 600_001  # 20 minutes at 500 Hz, both ends included
@@ -123,7 +123,7 @@ def _str(d: dict, name: str, pattern: re.Pattern | None = None, max_len: int | N
     max_len = max_len or LIMITS.max_string
     if not isinstance(v, str) or len(v) > max_len:
         raise MessageError(f"field '{name}' must be a string of at most {max_len} characters")
-    if pattern is not None and not pattern.match(v):
+    if pattern is not None and not pattern.fullmatch(v):
         raise MessageError(f"field '{name}' is {v[:80]!r}, expected to match {pattern.pattern}")
     return v
 
@@ -448,7 +448,7 @@ class DemoQuery:
     @classmethod
     def from_wire(cls, d: dict) -> "DemoQuery":
         skill = _str(d, "skill")
-        if skill and not _SKILL.match(skill):
+        if skill and not _SKILL.fullmatch(skill):
             raise MessageError(f"field 'skill' is {skill[:80]!r}, expected to match {_SKILL.pattern}")
         ids = _get(d, "ids")
         if not isinstance(ids, list) or len(ids) > 100_000 or not all(
@@ -567,7 +567,7 @@ def decode(data: bytes, expected: type | tuple[type, ...] | None = None):
     if not isinstance(obj, dict):
         raise MessageError(f"message is a msgpack {type(obj).__name__}, expected a map")
     version = obj.get("v")
-    if version != SCHEMA_VERSION:
+    if type(version) is not int or version != SCHEMA_VERSION:
         raise MessageError(f"schema version {version!r}, expected {SCHEMA_VERSION}")
     kind = obj.get("type")
     cls = _TYPES.get(kind) if isinstance(kind, str) else None

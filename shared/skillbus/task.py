@@ -27,6 +27,8 @@ __all__ = ["TaskError", "SkillSpec", "PrompSpec", "Task", "load_task", "parse_ta
 
 SCHEMA_VERSION = 1
 N_JOINTS = 6
+#: Longest skill a task may describe (s): 75,000 control steps at 125 Hz, what a worker accepts.
+MAX_DURATION = 600.0
 
 
 class TaskError(ValueError):
@@ -225,8 +227,8 @@ def _build(data: dict, text: str) -> Task:
     if not isinstance(table["name"], str) or not table["name"]:
         _fail(f"skill.name is {table['name']!r}, expected a non-empty string")
     duration = _number(table["duration"], "skill.duration")
-    if duration <= 0:
-        _fail(f"skill.duration is {duration}, expected a positive number of seconds")
+    if not 0 < duration <= MAX_DURATION:
+        _fail(f"skill.duration is {duration}, expected a positive number of seconds, at most {MAX_DURATION:g}")
     n_demos = _integer(table.get("n_demos", 10), "skill.n_demos")
     if n_demos < 2:
         _fail(f"skill.n_demos is {n_demos}, expected at least 2 (a covariance needs two demos)")
