@@ -8,9 +8,8 @@ and rollout workers ``python -m skillbus.cli worker -n 1 --connect <that endpoin
 (one process each), and measures in this one run:
 
 1. Throughput on the 3 s task (default tasks/paper_5_1.toml, 376 control steps). The same
-   batches of weights (weights = ProMP mean of the
-   task's simulated demonstrations + seeded Gaussian noise, sigma 0.05; default 24
-   batches x 10 roll-outs) go through
+   batches of weights (ProMP mean of the task's simulated demonstrations + seeded
+   Gaussian noise, sigma 0.05; default 24 batches x 10 roll-outs) go through
 
      inproc   ``InProcessEvaluator`` in this process;
      bus1     ``BusEvaluator`` with 1 worker process;
@@ -20,23 +19,29 @@ and rollout workers ``python -m skillbus.cli worker -n 1 --connect <that endpoin
               roll-outs of a batch (chunksize 1) returning the per-step costs;
      pool1    the same Pool with 1 process.
 
-   The batches are split into rounds (default 6, 4 batches each) run in mirrored order
-   (inproc bus1 bus2 pool2 pool1, then pool1 pool2 bus2 bus1 inproc, ...) so that slow
-   drifts hit every path alike, and each ratio's two paths run back to back in every
-   round (the per-round ratios are reported too, as median and range); every path runs one untimed warm-up batch (other weights) at the
-   start of each of its phases, and the bus paths warm up until every live worker has
-   returned a result. The router and worker 1 stay up for the whole run; worker 2 is
-   started before each forward round's bus2 phase and stopped (SIGTERM) before each
-   mirrored round's bus1 phase.
-   Reported per path: roll-outs/s (roll-outs / summed batch wall time), CPU seconds of
-   this (learner) process (``time.process_time``, all its threads: Zenoh's included), of
-   the router and worker processes or the pool processes (``/proc/<pid>/stat``), and the
-   busy CPU of every other process on the machine (``/proc/stat`` minus ours: the noise
-   from other users, in cores; the hypervisor's steal time is reported apart). Ratios:
-   bus1/inproc (target >= 0.95, i.e. the bus costs under 5 %), bus2/bus1 (target
-   >= 1.8), pool2/pool1 (reference: what 2 processes give on this machine without any
-   bus), bus2/pool2. Every path's per-step costs must equal the in-process ones bit for
-   bit (asserted; the bus paths also compare via-point errors and tracking errors).
+   The machine is shared and its speed drifts by +-15 % within seconds, so the paths are
+   interleaved batch by batch. The batches are split into rounds (default 6 of 4
+   batches); a round has a 1-worker segment, where every batch goes through inproc, bus1
+   and pool1 one after the other (order rotated from batch to batch), and a 2-worker
+   segment, where every batch goes through bus2 and pool2 (order alternated). Even rounds
+   run the 1-worker segment first, odd rounds the 2-worker one, so worker 2 is started
+   (before a 2-worker segment) and stopped with SIGTERM (before a 1-worker segment) once
+   every two rounds; the router and worker 1 stay up for the whole run. At the start of a
+   segment every path of it runs one untimed warm-up batch (other weights), the bus
+   until every live worker has returned a result. Nothing else runs in between: the
+   pool processes and idle workers wait blocked.
+   Reported per path: roll-outs/s (roll-outs / summed batch wall time); CPU seconds of
+   this (learner) process (``time.process_time``, all its threads, Zenoh's included), of
+   the router, of the worker processes or of the pool processes (``/proc/<pid>/stat``);
+   and the busy CPU of every other process on the machine (``/proc/stat`` minus ours:
+   noise from other users, in cores; the hypervisor's steal time apart).
+   Ratios: bus1/inproc (target >= 0.95, i.e. the bus costs under 5 %), bus2/bus1
+   (target >= 1.8), pool2/pool1 (reference: what 2 processes give on this machine
+   without any bus), bus2/pool2, pool1/inproc. Each is given over all roll-outs (ratio of
+   the summed times) and as the median (and quartiles) of paired ratios: per batch for
+   paths of the same segment (same batch, seconds apart), per round for bus2/bus1 and
+   pool2/pool1. Every path's per-step costs must equal the in-process ones bit for bit
+   (asserted; the bus paths also compare via-point errors and tracking errors).
 
 2. The per-message cost, exposed by a light roll-out: the task with skill.duration 0.05 s
    (7 control steps) and its via-point at 0.025 s, made by editing the TOML text and
@@ -44,8 +49,11 @@ and rollout workers ``python -m skillbus.cli worker -n 1 --connect <that endpoin
    in batches of 50 (defaults) in process and on the bus with 1 worker, interleaved batch
    by batch (in-process first on even batches, bus first on odd ones). Overhead per
    roll-out = bus - in-process time per roll-out (median of the paired batch differences).
-   A worker holds one roll-out at a time (its credit is 1 slot), so each roll-out pays the
-   whole round trip job -> worker -> result + credit -> learner.
+   With ``--worker-slots 1`` a worker holds one roll-out at a time, so each roll-out also
+   pays the whole round trip job -> worker -> result + credit -> learner; with 2 slots
+   (the worker's default since commit 2fa7fa5) the next job waits in the worker's queue
+   and the overhead is the worker's own per-message work (decode the job, encode and put
+   the result and the credit), unless the learner or the router is slower than that.
    How many workers one learner can keep busy on the 3 s task:
      N = T_3s / c
    where T_3s is the in-process time of one 3 s roll-out (part 1) and c the learner-side
@@ -55,14 +63,15 @@ and rollout workers ``python -m skillbus.cli worker -n 1 --connect <that endpoin
    overhead (bus - in-process wall time), N is a lower bound: that overhead includes the
    network round trip and the worker's own decode/encode, during which the learner is
    idle and could serve other workers. With c = this process's CPU time per light
-   roll-out on the bus (learner-side CPU), N is closer to the real limit, and the
-   router's CPU per roll-out gives its own such limit when it shares the machine.
+   roll-out on the bus (learner-side CPU), N is closer to the real limit; the router's
+   CPU per roll-out gives its own such limit when it shares the learner's machine.
 
-3. Prints a markdown table and writes benchmarks/results/bus_throughput.json; the services'
-   logs go to benchmarks/results/bus_throughput_logs/.
+3. Prints markdown tables and writes benchmarks/results/bus_throughput.json; the
+   services' logs go to benchmarks/results/bus_throughput_logs/ (overwritten each run).
 
 Options: --task PATH, --batches N (24), --batch-size K (10), --rounds R (6), --sigma S
-(0.05), --seed N (0), --light-rollouts N (500), --light-batch K (50), --out PATH.
+(0.05), --seed N (0), --light-rollouts N (500), --light-batch K (50), --worker-slots N
+(passed to the workers as --slots; default: the worker's own default), --out PATH.
 """
 
 from __future__ import annotations
@@ -97,6 +106,7 @@ from skillbus.task import Task, load_task, parse_task
 from skillbus.transport import TransportConfig, keys, open_session
 from skillbus_learner.bus import BusConfig, BusEvaluator
 from skillbus_learner.loop import InProcessEvaluator, imitate, task_demos
+from skillbus_worker.worker import WorkerConfig
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "benchmarks" / "results" / "bus_throughput.json"
@@ -163,8 +173,9 @@ def free_port() -> int:
 class Services:
     """`skillbus router` and `skillbus worker` processes, each in its own process group."""
 
-    def __init__(self, logdir: Path) -> None:
+    def __init__(self, logdir: Path, worker_args: tuple[str, ...] = ()) -> None:
         self.logdir = logdir
+        self.worker_args = worker_args
         self.procs: dict[str, tuple[subprocess.Popen, Path]] = {}
         self.endpoint = ""
 
@@ -189,7 +200,8 @@ class Services:
         return self.endpoint
 
     def worker(self, name: str) -> subprocess.Popen:
-        return self.start(name, "worker", "-n", "1", "--connect", self.endpoint, ready=b"serving")
+        return self.start(name, "worker", "-n", "1", *self.worker_args, "--connect", self.endpoint,
+                          ready=b"serving")
 
     def pid(self, name: str) -> int:
         return self.procs[name][0].pid
@@ -284,6 +296,19 @@ def mean_weights(task: Task) -> np.ndarray:
     return np.asarray(imitate(task, task_demos(task)).mean, dtype=float)
 
 
+PATHS = ("inproc", "bus1", "bus2", "pool1", "pool2")
+SEGMENTS = {1: ("inproc", "bus1", "pool1"), 2: ("bus2", "pool2")}
+NAMES = {"inproc": "in-process", "bus1": "bus, 1 worker", "bus2": "bus, 2 workers",
+         "pool1": "Pool(1, spawn)", "pool2": "Pool(2, spawn)"}
+COUNTERS = ("redispatched", "duplicates", "rejected")
+
+
+def spread(x) -> dict:
+    x = np.asarray(x, dtype=float)
+    return {"median": float(np.median(x)), "q1": float(np.percentile(x, 25)), "q3": float(np.percentile(x, 75)),
+            "min": float(x.min()), "max": float(x.max()), "n": int(x.size), "values": x.tolist()}
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[1])
     ap.add_argument("--task", type=Path, default=ROOT / "tasks" / "paper_5_1.toml")
@@ -294,6 +319,7 @@ def main() -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--light-rollouts", type=int, default=500)
     ap.add_argument("--light-batch", type=int, default=50)
+    ap.add_argument("--worker-slots", type=int, default=None)
     ap.add_argument("--out", type=Path, default=RESULTS)
     args = ap.parse_args()
     if args.batches % args.rounds:
@@ -311,45 +337,49 @@ def main() -> int:
     info = machine_info()
     task = load_task(args.task)
     mean = mean_weights(task)
-    rng = np.random.default_rng(args.seed)
     K, B, R = args.batch_size, args.batches, args.rounds
-    batches = mean + args.sigma * rng.standard_normal((B, K, mean.size))
+    batches = mean + args.sigma * np.random.default_rng(args.seed).standard_normal((B, K, mean.size))
     warm = mean + args.sigma * np.random.default_rng(args.seed + 1000).standard_normal((K, mean.size))
     per_round = B // R
     print(f"task {task.name}: {task.n_steps} control steps; {B} batches x {K} roll-outs, {R} rounds; "
           f"load average {info['load_average_at_start']}", flush=True)
 
     LOGS.mkdir(parents=True, exist_ok=True)
-    services = Services(LOGS)
-    session = ev = ev_light = counter = None
-    pools: dict[int, mp.pool.Pool] = {}
+    services = Services(LOGS, () if args.worker_slots is None else ("--slots", str(args.worker_slots)))
+    worker_slots = args.worker_slots if args.worker_slots is not None else WorkerConfig.slots
+    session = ev = ev_light = None
+    pools: dict = {}
     ctx = mp.get_context("spawn")
     inproc = InProcessEvaluator()
-    costs: dict[str, list[np.ndarray]] = {p: [] for p in ("inproc", "bus1", "bus2", "pool2", "pool1")}
-    extra: dict[str, list] = {p: [] for p in ("inproc", "bus1", "bus2")}  # (via-point error, tracking error)
-    times: dict[str, list[float]] = {p: [] for p in costs}
-    cpu_learner: dict[str, float] = {p: 0.0 for p in costs}
-    cpu_router: dict[str, float] = {p: 0.0 for p in ("bus1", "bus2")}
-    cpu_workers: dict[str, float] = {p: 0.0 for p in ("bus1", "bus2")}
-    warmups: dict[str, int] = {p: 0 for p in costs}
-    cpu_others: dict[str, float] = {p: 0.0 for p in costs}  # busy CPU of processes not ours
-    cpu_steal: dict[str, float] = {p: 0.0 for p in costs}
-    cpu_pool: dict[str, float] = {p: 0.0 for p in ("pool1", "pool2")}
-    round_wall: dict[str, list[float]] = {p: [] for p in costs}
-    ev_counters_timed = {"redispatched": 0, "duplicates": 0, "rejected": 0}
+    fields_ = ("wall", "learner_cpu", "router_cpu", "service_cpu", "others_cpu", "steal")
+    rec = {p: {f: [0.0] * B for f in fields_} for p in PATHS}  # per path, per batch
+    costs: dict[str, list] = {p: [None] * B for p in PATHS}
+    extra: dict[str, list] = {p: [None] * B for p in ("inproc", "bus1", "bus2")}  # via-point and tracking errors
+    warmups = {p: 0 for p in PATHS}
+    counters_timed = {k: 0 for k in COUNTERS}
     try:
         services.router()
         services.worker("worker1")
         session = open_session(TransportConfig(connect=(services.endpoint,)))
         run_id = f"bench-bus-{os.getpid()}"
         ev = BusEvaluator(session, run_id, task, BusConfig(), status_template(run_id, task))
-        for n in (2, 1):
+        for n in (1, 2):
             pools[n] = ctx.Pool(n, initializer=_pool_init, initargs=(task.source, mean))
 
         # Idle learner: what this process burns with the bus evaluator open and nothing to do.
         c0, t0 = time.process_time(), time.perf_counter()
         time.sleep(2.0)
         idle_cpu_fraction = (time.process_time() - c0) / (time.perf_counter() - t0)
+
+        second: list = [None]  # name of the running second worker
+
+        def set_workers(n: int) -> None:
+            if n == 2 and second[0] is None:
+                second[0] = f"worker2_{sum(k.startswith('worker2') for k in services.procs) + 1}"
+                services.worker(second[0])
+            elif n == 1 and second[0] is not None:
+                services.stop(second[0])
+                second[0] = None
 
         def bus_warm(n_workers: int) -> int:
             """Warm-up batches until every live worker has returned a result."""
@@ -363,69 +393,68 @@ def main() -> int:
             finally:
                 counter.close()
 
-        second: list[str | None] = [None]  # name of the running second worker
+        def run(path: str, b: np.ndarray):
+            if path == "inproc":
+                return inproc.evaluate(task, b)
+            if path.startswith("bus"):
+                return ev.evaluate(task, b)
+            return pools[int(path[-1])].map(_pool_rollout, list(b), chunksize=1)
 
-        def set_workers(n: int) -> None:
-            if n == 2 and second[0] is None:
-                second[0] = f"worker2_{sum(k.startswith('worker2') for k in services.procs) + 1}"
-                services.worker(second[0])
-            elif n == 1 and second[0] is not None:
-                services.stop(second[0])
-                second[0] = None
-
-        def phase(path: str, rows: np.ndarray) -> None:
-            n_bus = {"bus1": 1, "bus2": 2}.get(path)
-            if n_bus:
-                set_workers(n_bus)
-                warmups[path] += bus_warm(n_bus)
-                before = {k: getattr(ev, k) for k in ev_counters_timed}
-                wpids = [services.pid("worker1")] + ([services.pid(second[0])] if n_bus == 2 else [])
-                r0 = cpu_seconds(services.pid("router"))
-                w0 = sum(cpu_seconds(p) for p in wpids)
-                run = lambda b: ev.evaluate(task, b)  # noqa: E731
-            elif path == "inproc":
-                inproc.evaluate(task, warm)
-                warmups[path] += 1
-                run = lambda b: inproc.evaluate(task, b)  # noqa: E731
+        def warm_up(path: str) -> None:
+            if path.startswith("bus"):
+                warmups[path] += bus_warm(int(path[-1]))
             else:
-                pool = pools[int(path[-1])]
-                pool.map(_pool_rollout, list(warm), chunksize=1)
+                run(path, warm)
                 warmups[path] += 1
-                run = lambda b: pool.map(_pool_rollout, list(b), chunksize=1)  # noqa: E731
-            own = [os.getpid()] + [pr.pid for pr, _ in services.procs.values() if pr.poll() is None]
-            own += [w.pid for pl in pools.values() for w in pl._pool]  # noqa: SLF001 (pool processes)
-            o0, s0, st0 = sum(cpu_seconds(p) for p in own), system_busy_seconds(), steal_seconds()
-            ppids = [w.pid for w in pools[int(path[-1])]._pool] if path.startswith("pool") else []  # noqa: SLF001
-            p0 = sum(cpu_seconds(p) for p in ppids)
-            c0 = time.process_time()
-            for b in rows:
-                t = time.perf_counter()
-                out = run(b)
-                times[path].append(time.perf_counter() - t)
-                if path.startswith("pool"):
-                    costs[path].extend(out)
-                else:
-                    costs[path].extend(r.cost.per_step for r in out)
-                    extra[path].extend((r.cost.via_point_error, r.tracking_error) for r in out)
-            cpu_learner[path] += time.process_time() - c0
-            cpu_others[path] += (system_busy_seconds() - s0) - (sum(cpu_seconds(p) for p in own) - o0)
-            cpu_steal[path] += steal_seconds() - st0
-            if ppids:
-                cpu_pool[path] += sum(cpu_seconds(p) for p in ppids) - p0
-            round_wall[path].append(sum(times[path][-len(rows):]))
-            if n_bus:
-                cpu_router[path] += cpu_seconds(services.pid("router")) - r0
-                cpu_workers[path] += sum(cpu_seconds(p) for p in wpids) - w0
-                for k in ev_counters_timed:
-                    ev_counters_timed[k] += getattr(ev, k) - before[k]
-            print(f"  {path:6s} {len(rows) * K:4d} roll-outs in {sum(times[path][-len(rows):]):6.3f} s", flush=True)
 
-        order = ["inproc", "bus1", "bus2", "pool2", "pool1"]
+        def own_pids() -> list[int]:
+            pids = [os.getpid()] + [pr.pid for pr, _ in services.procs.values() if pr.poll() is None]
+            return pids + [w.pid for pl in pools.values() for w in pl._pool]  # noqa: SLF001 (pool processes)
+
+        def service_pids(path: str) -> list[int]:
+            if path == "bus1":
+                return [services.pid("worker1")]
+            if path == "bus2":
+                return [services.pid("worker1"), services.pid(second[0])]
+            if path.startswith("pool"):
+                return [w.pid for w in pools[int(path[-1])]._pool]  # noqa: SLF001
+            return []
+
+        def timed(path: str, i: int) -> None:
+            own, sp, rpid = own_pids(), service_pids(path), services.pid("router")
+            before = {k: getattr(ev, k) for k in COUNTERS}
+            o0, x0, r0 = sum(map(cpu_seconds, own)), sum(map(cpu_seconds, sp)), cpu_seconds(rpid)
+            s0, st0 = system_busy_seconds(), steal_seconds()
+            c0, t0 = time.process_time(), time.perf_counter()
+            out = run(path, batches[i])
+            wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+            s1, st1 = system_busy_seconds(), steal_seconds()
+            o1, x1, r1 = sum(map(cpu_seconds, own)), sum(map(cpu_seconds, sp)), cpu_seconds(rpid)
+            d = rec[path]
+            d["wall"][i], d["learner_cpu"][i], d["router_cpu"][i], d["service_cpu"][i] = wall, cpu, r1 - r0, x1 - x0
+            d["others_cpu"][i], d["steal"][i] = (s1 - s0) - (o1 - o0), st1 - st0
+            if path.startswith("pool"):
+                costs[path][i] = list(out)
+            else:
+                costs[path][i] = [r.cost.per_step for r in out]
+                extra[path][i] = [(r.cost.via_point_error, r.tracking_error) for r in out]
+            if path.startswith("bus"):
+                for k in COUNTERS:
+                    counters_timed[k] += getattr(ev, k) - before[k]
+
         for r in range(R):
-            print(f"round {r + 1}/{R}", flush=True)
-            rows = batches[r * per_round:(r + 1) * per_round]
-            for path in order if r % 2 == 0 else order[::-1]:
-                phase(path, rows)
+            idx = list(range(r * per_round, (r + 1) * per_round))
+            for seg in ((1, 2) if r % 2 == 0 else (2, 1)):
+                set_workers(seg)
+                seg_paths = SEGMENTS[seg]
+                for p in seg_paths:
+                    warm_up(p)
+                for i in idx:
+                    k = i % len(seg_paths)
+                    for p in seg_paths[k:] + seg_paths[:k]:
+                        timed(p, i)
+                print(f"round {r + 1}/{R}, {seg} worker(s): "
+                      + ", ".join(f"{p} {sum(rec[p]['wall'][i] for i in idx):.3f} s" for p in seg_paths), flush=True)
         ev.close()
         ev = None
 
@@ -445,11 +474,9 @@ def main() -> int:
             ev_light.evaluate(light, light_batches[0])
         t_in, t_bus, light_costs_in, light_costs_bus = [], [], [], []
         cpu_light_bus = 0.0
-        r0 = cpu_seconds(services.pid("router"))
-        w0 = cpu_seconds(services.pid("worker1"))
-        own = [os.getpid(), services.pid("router"), services.pid("worker1")]
-        own += [w.pid for pl in pools.values() for w in pl._pool]  # noqa: SLF001
-        o0, s0, tl0 = sum(cpu_seconds(p) for p in own), system_busy_seconds(), time.perf_counter()
+        own = own_pids()
+        r0, w0 = cpu_seconds(services.pid("router")), cpu_seconds(services.pid("worker1"))
+        o0, s0, tl0 = sum(map(cpu_seconds, own)), system_busy_seconds(), time.perf_counter()
         for i, b in enumerate(light_batches):
             for which in (("in", "bus") if i % 2 == 0 else ("bus", "in")):
                 c0, t = time.process_time(), time.perf_counter()
@@ -462,12 +489,12 @@ def main() -> int:
                     t_bus.append(time.perf_counter() - t)
                     cpu_light_bus += time.process_time() - c0
                     light_costs_bus.extend(r.cost.per_step for r in out)
-        # the router and worker also idle through the in-process batches: tiny, included
+        # the router and the worker idle through the in-process batches: included, tiny
         cpu_light_router = cpu_seconds(services.pid("router")) - r0
         cpu_light_worker = cpu_seconds(services.pid("worker1")) - w0
-        light_others_cores = ((system_busy_seconds() - s0) - (sum(cpu_seconds(p) for p in own) - o0)) / (
+        light_others_cores = ((system_busy_seconds() - s0) - (sum(map(cpu_seconds, own)) - o0)) / (
             time.perf_counter() - tl0)
-        light_counters = {k: getattr(ev_light, k) for k in ev_counters_timed}
+        light_counters = {k: getattr(ev_light, k) for k in COUNTERS}
         ev_light.close()
         ev_light = None
     finally:
@@ -486,15 +513,15 @@ def main() -> int:
     served = services.served()
 
     # ------------------------------------------------------------- correctness
-    ref = np.array(costs["inproc"])
-    identical = {}
-    for path in ("bus1", "bus2", "pool2", "pool1"):
-        got = np.array(costs[path])
-        identical[path] = bool(got.shape == ref.shape and got.tobytes() == ref.tobytes())
-    for path in ("bus1", "bus2"):
-        identical[path] = identical[path] and all(
-            a[0].tobytes() == b[0].tobytes() and a[1] == b[1] for a, b in zip(extra["inproc"], extra[path])
-        )
+    flat = {p: np.array([c for batch in costs[p] for c in batch]) for p in PATHS}
+    ref = flat["inproc"]
+    identical = {p: bool(flat[p].shape == ref.shape and flat[p].tobytes() == ref.tobytes())
+                 for p in PATHS if p != "inproc"}
+    ref_extra = [e for batch in extra["inproc"] for e in batch]
+    for p in ("bus1", "bus2"):
+        got = [e for batch in extra[p] for e in batch]
+        identical[p] = identical[p] and len(got) == len(ref_extra) and all(
+            a[0].tobytes() == b[0].tobytes() and a[1] == b[1] for a, b in zip(ref_extra, got))
     li, lb = np.array(light_costs_in), np.array(light_costs_bus)
     identical["light_bus1"] = bool(li.shape == lb.shape and li.tobytes() == lb.tobytes())
     print(f"per-step costs bit-identical to in-process: {identical}")
@@ -503,57 +530,53 @@ def main() -> int:
     # ------------------------------------------------------------------ numbers
     n_total = B * K
     paths = {}
-    for path in costs:
-        wall = sum(times[path])
-        paths[path] = {
+    for p in PATHS:
+        d = {f: float(sum(rec[p][f])) for f in fields_}
+        wall = d["wall"]
+        paths[p] = {
             "rollouts": n_total,
             "wall_s": wall,
             "rollouts_per_s": n_total / wall,
             "ms_per_rollout": 1e3 * wall / n_total,
-            "batch_wall_s": times[path],
-            "learner_cpu_s": cpu_learner[path],
-            "learner_cpu_fraction_of_wall": cpu_learner[path] / wall,
-            "warmup_batches": warmups[path],
-            "other_processes_cpu_s": cpu_others[path],
-            "other_processes_cores_busy": cpu_others[path] / wall,
-            "steal_cores": cpu_steal[path] / wall,
-            "round_wall_s": round_wall[path],
+            "learner_cpu_s": d["learner_cpu"],
+            "learner_cpu_fraction_of_wall": d["learner_cpu"] / wall,
+            "router_cpu_s": d["router_cpu"],
+            "service_cpu_s": d["service_cpu"],  # workers (bus), pool processes (pool), 0 (inproc)
+            "service_cpu_ms_per_rollout": 1e3 * d["service_cpu"] / n_total,
+            "other_processes_cores_busy": d["others_cpu"] / wall,
+            "steal_cores": d["steal"] / wall,
+            "warmup_batches": warmups[p],
+            "batch_wall_s": rec[p]["wall"],
         }
-        if path in cpu_pool:
-            paths[path].update({"pool_processes_cpu_s": cpu_pool[path],
-                                "pool_cpu_ms_per_rollout": 1e3 * cpu_pool[path] / n_total})
-        if path in cpu_router:
-            n_w = 1 if path == "bus1" else 2
-            paths[path].update({
-                "router_cpu_s": cpu_router[path],
-                "workers_cpu_s": cpu_workers[path],
-                "cpu_all_processes_fraction_of_cores": (cpu_learner[path] + cpu_router[path] + cpu_workers[path])
-                / (wall * (os.cpu_count() or 1)),
-                "worker_cpu_ms_per_rollout": 1e3 * cpu_workers[path] / n_total,
-                "workers": n_w,
-            })
-    tput = {p: paths[p]["rollouts_per_s"] for p in paths}
+    tput = {p: paths[p]["rollouts_per_s"] for p in PATHS}
+    w = {p: np.array(rec[p]["wall"]) for p in PATHS}
+    rounds = [slice(r * per_round, (r + 1) * per_round) for r in range(R)]
     ratios = {
-        "bus1_over_inproc": tput["bus1"] / tput["inproc"],
-        "bus2_over_bus1": tput["bus2"] / tput["bus1"],
-        "pool2_over_pool1": tput["pool2"] / tput["pool1"],
-        "bus2_over_pool2": tput["bus2"] / tput["pool2"],
-        "pool1_over_inproc": tput["pool1"] / tput["inproc"],
-    }
-    def per_round(a: str, b: str) -> dict:
-        r_ = [rb / ra for ra, rb in zip(round_wall[a], round_wall[b])]  # wall b / wall a = tput a / tput b
-        return {"per_round": r_, "median": float(np.median(r_)), "min": min(r_), "max": max(r_)}
-
-    ratios_per_round = {
-        "bus1_over_inproc": per_round("bus1", "inproc"),
-        "bus2_over_bus1": per_round("bus2", "bus1"),
-        "pool2_over_pool1": per_round("pool2", "pool1"),
-        "bus2_over_pool2": per_round("bus2", "pool2"),
+        "bus1_over_inproc": {"all": tput["bus1"] / tput["inproc"], "paired": spread(w["inproc"] / w["bus1"]),
+                             "paired_by": "batch"},
+        "bus2_over_bus1": {"all": tput["bus2"] / tput["bus1"],
+                           "paired": spread([w["bus1"][s].sum() / w["bus2"][s].sum() for s in rounds]),
+                           "paired_by": "round"},
+        "pool2_over_pool1": {"all": tput["pool2"] / tput["pool1"],
+                             "paired": spread([w["pool1"][s].sum() / w["pool2"][s].sum() for s in rounds]),
+                             "paired_by": "round"},
+        "bus2_over_pool2": {"all": tput["bus2"] / tput["pool2"], "paired": spread(w["pool2"] / w["bus2"]),
+                            "paired_by": "batch"},
+        "pool1_over_inproc": {"all": tput["pool1"] / tput["inproc"], "paired": spread(w["inproc"] / w["pool1"]),
+                              "paired_by": "batch"},
     }
     verdict = {
-        "bus_overhead_under_5pct": ratios["bus1_over_inproc"] >= TARGET_BUS_OVERHEAD,
-        "bus2_over_bus1_at_least_1.8": ratios["bus2_over_bus1"] >= TARGET_SCALING,
+        "bus1_over_inproc_at_least_0.95": ratios["bus1_over_inproc"]["all"] >= TARGET_BUS_OVERHEAD,
+        "bus1_over_inproc_paired_median_at_least_0.95":
+            ratios["bus1_over_inproc"]["paired"]["median"] >= TARGET_BUS_OVERHEAD,
+        "bus2_over_bus1_at_least_1.8": ratios["bus2_over_bus1"]["all"] >= TARGET_SCALING,
+        "bus2_over_bus1_paired_median_at_least_1.8": ratios["bus2_over_bus1"]["paired"]["median"] >= TARGET_SCALING,
     }
+    cpu_ms = {"inproc (learner)": 1e3 * paths["inproc"]["learner_cpu_s"] / n_total,
+              "bus1 (worker)": paths["bus1"]["service_cpu_ms_per_rollout"],
+              "bus2 (workers)": paths["bus2"]["service_cpu_ms_per_rollout"],
+              "pool1 (pool process)": paths["pool1"]["service_cpu_ms_per_rollout"],
+              "pool2 (pool processes)": paths["pool2"]["service_cpu_ms_per_rollout"]}
 
     t_in_a, t_bus_a = np.array(t_in) / LK, np.array(t_bus) / LK
     overhead_s = float(np.median(t_bus_a - t_in_a))
@@ -570,15 +593,11 @@ def main() -> int:
         "batch_size": LK,
         "inproc_us_per_rollout_median": 1e6 * float(np.median(t_in_a)),
         "bus1_us_per_rollout_median": 1e6 * float(np.median(t_bus_a)),
-        "inproc_us_per_rollout_mean": 1e6 * float(t_in_a.mean()),
-        "bus1_us_per_rollout_mean": 1e6 * float(t_bus_a.mean()),
         "overhead_us_per_rollout": 1e6 * overhead_s,
-        "overhead_us_per_rollout_paired_min_max": [1e6 * float((t_bus_a - t_in_a).min()),
-                                                   1e6 * float((t_bus_a - t_in_a).max())],
+        "overhead_us_paired": spread(1e6 * (t_bus_a - t_in_a)),
         "learner_cpu_us_per_rollout_bus": 1e6 * learner_cpu_per,
         "router_cpu_us_per_rollout": 1e6 * router_cpu_per,
         "worker_cpu_us_per_rollout": 1e6 * worker_cpu_per,
-        "worker_cpu_minus_inproc_us_per_rollout": 1e6 * (worker_cpu_per - float(np.median(t_in_a))),
         "evaluator_counters": light_counters,
         "other_processes_cores_busy": light_others_cores,
         "batch_wall_s_inproc": t_in,
@@ -589,9 +608,9 @@ def main() -> int:
         "workers_per_learner_from_overhead": t3 / overhead_s if overhead_s > 0 else float("inf"),
         "workers_per_learner_from_learner_cpu": t3 / learner_cpu_per if learner_cpu_per > 0 else float("inf"),
         "workers_per_router_from_router_cpu": t3 / router_cpu_per if router_cpu_per > 0 else float("inf"),
-        "worker_utilisation_3s_one_slot": t3 / (t3 + overhead_s),
+        "worker_utilisation_3s_if_overhead_serial": t3 / (t3 + overhead_s),
         "formula": "N = T_3s / c: the learner spends c per roll-out, serially; N workers return N results per "
-                   "T_3s, i.e. N*c of learner time per T_3s, which saturates the learner at N = T_3s / c. "
+                   "T_3s, i.e. ask N*c of learner time per T_3s, which saturates the learner at N = T_3s / c. "
                    "c = bus - in-process wall time per light roll-out gives a lower bound on N (it includes the "
                    "round trip, during which the learner waits); c = learner CPU per light roll-out is closer "
                    "to the real limit.",
@@ -602,46 +621,39 @@ def main() -> int:
     print(f"## Rollout service over Zenoh ({info['date_utc']}, commit {info['commit']}"
           f"{' + uncommitted changes' if info['dirty'] else ''})")
     print()
-    print(f"3 s task ({task.n_steps} control steps), {n_total} roll-outs per path ({B} batches x {K}, {R} rounds)")
+    print(f"3 s task ({task.n_steps} control steps), {n_total} roll-outs per path ({B} batches x {K}, {R} rounds, "
+          f"interleaved batch by batch); workers with {worker_slots} slot(s)")
     print()
-    print("| path | roll-outs/s | ms/roll-out | learner CPU s (% of wall) | router CPU s | workers CPU s "
-          "| others' CPU (cores) |")
+    print("| path | roll-outs/s | ms/roll-out | learner CPU s (% of wall) | router CPU s "
+          "| CPU ms/roll-out where it ran | others' CPU (cores) |")
     print("|---|---:|---:|---:|---:|---:|---:|")
-    names = {"inproc": "in-process", "bus1": "bus, 1 worker", "bus2": "bus, 2 workers",
-             "pool2": "Pool(2, spawn)", "pool1": "Pool(1, spawn)"}
-    for p in ("inproc", "bus1", "bus2", "pool1", "pool2"):
+    for p in PATHS:
         d = paths[p]
-        r_ = f"{d['router_cpu_s']:.2f}" if "router_cpu_s" in d else "-"
-        w_ = f"{d['workers_cpu_s']:.2f}" if "workers_cpu_s" in d else "-"
-        print(f"| {names[p]} | {d['rollouts_per_s']:.1f} | {d['ms_per_rollout']:.2f} | "
-              f"{d['learner_cpu_s']:.2f} ({100 * d['learner_cpu_fraction_of_wall']:.0f} %) | {r_} | {w_} | "
-              f"{d['other_processes_cores_busy']:.2f} |")
+        where = 1e3 * d["learner_cpu_s"] / n_total if p == "inproc" else d["service_cpu_ms_per_rollout"]
+        print(f"| {NAMES[p]} | {d['rollouts_per_s']:.1f} | {d['ms_per_rollout']:.2f} | "
+              f"{d['learner_cpu_s']:.2f} ({100 * d['learner_cpu_fraction_of_wall']:.1f} %) | "
+              f"{d['router_cpu_s']:.2f} | {where:.2f} | {d['other_processes_cores_busy']:.2f} |")
     print()
-    def rr(key: str) -> str:
-        d = ratios_per_round[key]
-        return f"{d['median']:.3f} ({d['min']:.3f} - {d['max']:.3f})"
-
-    print("| ratio | all roll-outs | per round: median (min - max) | target |")
+    print("| ratio | all roll-outs | paired: median [quartiles] (min - max) | target |")
     print("|---|---:|---:|---|")
-    print(f"| bus 1 worker / in-process | {ratios['bus1_over_inproc']:.3f} | {rr('bus1_over_inproc')} "
-          f"| >= {TARGET_BUS_OVERHEAD} ({'met' if verdict['bus_overhead_under_5pct'] else 'NOT met'}) |")
-    print(f"| bus 2 workers / bus 1 worker | {ratios['bus2_over_bus1']:.3f} | {rr('bus2_over_bus1')} "
-          f"| >= {TARGET_SCALING} ({'met' if verdict['bus2_over_bus1_at_least_1.8'] else 'NOT met'}) |")
-    print(f"| Pool 2 / Pool 1 (reference) | {ratios['pool2_over_pool1']:.3f} | {rr('pool2_over_pool1')} | - |")
-    print(f"| bus 2 workers / Pool 2 | {ratios['bus2_over_pool2']:.3f} | {rr('bus2_over_pool2')} | - |")
-    print(f"| Pool 1 / in-process | {ratios['pool1_over_inproc']:.3f} | - | - |")
-    cpu_ms = {"in-process": 1e3 * paths["inproc"]["learner_cpu_s"] / n_total,
-              "bus1 worker": paths["bus1"]["worker_cpu_ms_per_rollout"],
-              "bus2 workers": paths["bus2"]["worker_cpu_ms_per_rollout"],
-              "pool1 process": paths["pool1"]["pool_cpu_ms_per_rollout"],
-              "pool2 processes": paths["pool2"]["pool_cpu_ms_per_rollout"]}
-    print("\nCPU ms per 3 s roll-out in the process that ran it: "
-          + ", ".join(f"{k} {v:.2f}" for k, v in cpu_ms.items()))
-    print("steal (cores) per path: " + ", ".join(f"{p} {paths[p]['steal_cores']:.3f}" for p in paths))
+    labels = {"bus1_over_inproc": ("bus 1 worker / in-process", TARGET_BUS_OVERHEAD),
+              "bus2_over_bus1": ("bus 2 workers / bus 1 worker", TARGET_SCALING),
+              "pool2_over_pool1": ("Pool 2 / Pool 1 (reference)", None),
+              "bus2_over_pool2": ("bus 2 workers / Pool 2", None),
+              "pool1_over_inproc": ("Pool 1 / in-process", None)}
+    for key, (label, target) in labels.items():
+        x = ratios[key]
+        q = x["paired"]
+        tgt = "-" if target is None else f">= {target}: all {'met' if x['all'] >= target else 'NOT met'}, " \
+              f"paired median {'met' if q['median'] >= target else 'NOT met'}"
+        print(f"| {label} | {x['all']:.3f} | {q['median']:.3f} [{q['q1']:.3f}, {q['q3']:.3f}] "
+              f"({q['min']:.3f} - {q['max']:.3f}), {q['n']} {x['paired_by']}{'es' if x['paired_by'] == 'batch' else 's'} "
+              f"| {tgt} |")
     print()
+    print("steal (cores) per path: " + ", ".join(f"{p} {paths[p]['steal_cores']:.3f}" for p in PATHS))
     print(f"idle learner (bus evaluator open, nothing to do): {100 * idle_cpu_fraction:.2f} % of a core")
-    print(f"evaluator counters during the timed batches: {ev_counters_timed}; worker roll-outs (warm-ups "
-          f"included): {served}")
+    print(f"evaluator counters during the timed batches: {counters_timed}; warm-up batches: {warmups}")
+    print(f"roll-outs per worker process (warm-ups and light part included): {served}")
     print()
     print(f"light task ({light.n_steps} control steps, {n_light} roll-outs each, batches of {LK}, interleaved):")
     print()
@@ -649,7 +661,9 @@ def main() -> int:
     print("|---|---:|")
     print(f"| in-process (median of batches) | {light_res['inproc_us_per_rollout_median']:.0f} |")
     print(f"| bus, 1 worker (median of batches) | {light_res['bus1_us_per_rollout_median']:.0f} |")
-    print(f"| overhead = bus - in-process (median of paired batches) | {light_res['overhead_us_per_rollout']:.0f} |")
+    q = light_res["overhead_us_paired"]
+    print(f"| overhead = bus - in-process (median [quartiles] of paired batches) | {q['median']:.0f} "
+          f"[{q['q1']:.0f}, {q['q3']:.0f}] |")
     print(f"| learner CPU per bus roll-out | {light_res['learner_cpu_us_per_rollout_bus']:.0f} |")
     print(f"| router CPU per bus roll-out | {light_res['router_cpu_us_per_rollout']:.0f} |")
     print(f"| worker CPU per bus roll-out | {light_res['worker_cpu_us_per_rollout']:.0f} |")
@@ -659,24 +673,24 @@ def main() -> int:
           f"T_3s / overhead = {capacity['workers_per_learner_from_overhead']:.0f} (lower bound); "
           f"T_3s / learner CPU = {capacity['workers_per_learner_from_learner_cpu']:.0f}; "
           f"router: T_3s / router CPU = {capacity['workers_per_router_from_router_cpu']:.0f}; "
-          f"one worker's utilisation with 1-slot credits = {100 * capacity['worker_utilisation_3s_one_slot']:.1f} %")
+          f"T_3s / (T_3s + overhead) = {100 * capacity['worker_utilisation_3s_if_overhead_serial']:.1f} %")
 
     args.out.parent.mkdir(parents=True, exist_ok=True)
     out = {
         "benchmark": "bus_throughput",
         "machine": info,
         "config": {"task": str(args.task), "batches": B, "batch_size": K, "rounds": R, "sigma": args.sigma,
-                   "seed": args.seed, "light_rollouts": n_light, "light_batch": LK, "order": order,
+                   "seed": args.seed, "light_rollouts": n_light, "light_batch": LK, "worker_slots": worker_slots,
+                   "segments": {str(k): list(v) for k, v in SEGMENTS.items()},
                    "bus_config": BusConfig().__dict__},
         "throughput": paths,
         "ratios": ratios,
-        "ratios_per_round": ratios_per_round,
-        "cpu_ms_per_rollout": cpu_ms,
+        "cpu_ms_per_rollout_where_it_ran": cpu_ms,
         "targets": {"bus1_over_inproc": TARGET_BUS_OVERHEAD, "bus2_over_bus1": TARGET_SCALING},
         "verdict": verdict,
         "identical": identical,
         "idle_learner_cpu_fraction": idle_cpu_fraction,
-        "evaluator_counters_timed": ev_counters_timed,
+        "evaluator_counters_timed": counters_timed,
         "worker_rollouts_logged": served,
         "light": light_res,
         "capacity": capacity,
