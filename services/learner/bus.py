@@ -193,11 +193,8 @@ class BusEvaluator:
             for (index, attempt), (worker, deadline) in list(in_flight.items()):
                 if deadline <= now:
                     del in_flight[(index, attempt)]
-                    if results[index] is None and attempt == attempts[index]:
+                    if self._send_again(index, attempt, results, attempts, todo):
                         log.warning("roll-out %d/%d on %s passed its deadline; sending it again", self.batch, index, worker)
-                        attempts[index] += 1
-                        self.redispatched += 1
-                        todo.appendleft(index)
             if todo and not self.alive:
                 if waiting_since is None:
                     waiting_since = now
@@ -223,6 +220,15 @@ class BusEvaluator:
                 continue
             remaining -= self._handle(event, results, attempts, errors, todo, in_flight, n)
         return results  # type: ignore[return-value]
+
+    def _send_again(self, index: int, attempt: int, results, attempts, todo) -> bool:
+        """Queue roll-out ``index`` once more if ``attempt`` is its latest and it has no result."""
+        if results[index] is not None or attempt != attempts[index]:
+            return False
+        attempts[index] += 1
+        self.redispatched += 1
+        todo.appendleft(index)
+        return True
 
     def _dispatch(self, todo, in_flight, attempts, weights, keep_execution) -> None:
         while todo:
@@ -250,11 +256,8 @@ class BusEvaluator:
             for (index, attempt), (w, _) in list(in_flight.items()):
                 if w == worker:
                     del in_flight[(index, attempt)]
-                    if results[index] is None and attempt == attempts[index]:
+                    if self._send_again(index, attempt, results, attempts, todo):
                         log.warning("worker %s is gone; sending roll-out %d/%d again", worker, self.batch, index)
-                        attempts[index] += 1
-                        self.redispatched += 1
-                        todo.appendleft(index)
             return 0
         if tag == "credit":
             try:
@@ -308,10 +311,7 @@ class BusEvaluator:
                 msg = f"roll-out {result.index} of batch {result.batch} failed {errors[result.index]} times: {error}"
                 self.publish_status(state="failed", message=msg)
                 raise RolloutFailedError(msg)
-            if result.attempt == attempts[result.index]:
-                attempts[result.index] += 1
-                self.redispatched += 1
-                todo.appendleft(result.index)
+            self._send_again(result.index, result.attempt, results, attempts, todo)
             return 0
         results[result.index] = _to_rollout(result)
         self.rollouts_done += 1
