@@ -28,7 +28,7 @@ and rollout workers ``python -m skillbus.cli worker -n 1 --connect <that endpoin
    (before a 2-worker segment) and stopped with SIGTERM (before a 1-worker segment) once
    every two rounds; the router and worker 1 stay up for the whole run. At the start of a
    segment every path of it runs one untimed warm-up batch (other weights), the bus
-   until every live worker has returned a result. Nothing else runs in between: the
+   until every live worker has returned a result and a batch ran without re-dispatch. Nothing else runs in between: the
    pool processes and idle workers wait blocked.
    Reported per path: roll-outs/s (roll-outs / summed batch wall time); CPU seconds of
    this (learner) process (``time.process_time``, all its threads, Zenoh's included), of
@@ -59,12 +59,20 @@ and rollout workers ``python -m skillbus.cli worker -n 1 --connect <that endpoin
    where T_3s is the in-process time of one 3 s roll-out (part 1) and c the learner-side
    time one roll-out costs. The learner serves the roll-outs one after the other; N
    workers each return a result every T_3s (plus latency), so they ask N * c seconds of
-   learner work per T_3s; the learner saturates at N = T_3s / c. With c = the measured
-   overhead (bus - in-process wall time), N is a lower bound: that overhead includes the
-   network round trip and the worker's own decode/encode, during which the learner is
-   idle and could serve other workers. With c = this process's CPU time per light
-   roll-out on the bus (learner-side CPU), N is closer to the real limit; the router's
-   CPU per roll-out gives its own such limit when it shares the learner's machine.
+   learner work per T_3s; the learner saturates at N = T_3s / c. Three values of c:
+   - the measured overhead (bus - in-process wall time per light roll-out): the formula
+     asked for; with 1 slot conservative (a lower bound on N), since it also holds the
+     worker's own decode/encode and the round trip, during which the learner is idle;
+     with 2 slots the learner's work overlaps the worker's and the overhead can be
+     smaller than the learner's CPU per roll-out, so it bounds nothing;
+   - this process's CPU time per light roll-out on the bus: the learner's own work per
+     roll-out when it is busy back to back, as it is at saturation;
+   - this process's CPU time per 3 s roll-out on the bus (part 1) less its idle burn
+     over that time (``idle_learner_cpu_fraction`` x wall time per roll-out): its work
+     per roll-out when every event wakes it from idle (colder, so dearer).
+   All three count the Zenoh threads of the process, which can run on another core.
+   The router's CPU per roll-out gives its own such limit when it shares the learner's
+   machine.
 
 3. Prints markdown tables and writes benchmarks/results/bus_throughput.json; the
    services' logs go to benchmarks/results/bus_throughput_logs/ (overwritten each run).
@@ -382,14 +390,21 @@ def main() -> int:
                 second[0] = None
 
         def bus_warm(n_workers: int) -> int:
-            """Warm-up batches until every live worker has returned a result."""
+            """Warm-up batches until every live worker has returned a result and one batch ran clean.
+
+            Clean = nothing re-dispatched: after a worker is stopped the evaluator may keep
+            it as alive with free slots (a late credit re-adds it, see the report), and the
+            roll-outs sent to it wait for the deadline; that must happen here, untimed.
+            """
             counter = ResultCounter(session, run_id)
             try:
                 for i in range(1, 11):
+                    before = ev.redispatched
                     ev.evaluate(task, warm)
-                    if len(counter.workers) >= n_workers:
+                    if len(counter.workers) >= n_workers and ev.redispatched == before:
                         return i
-                raise RuntimeError(f"only {len(counter.workers)} of {n_workers} workers answered in 10 warm-ups")
+                raise RuntimeError(f"{len(counter.workers)} of {n_workers} workers answered in 10 warm-ups, "
+                                   f"re-dispatches in every one")
             finally:
                 counter.close()
 
@@ -603,8 +618,15 @@ def main() -> int:
         "batch_wall_s_inproc": t_in,
         "batch_wall_s_bus1": t_bus,
     }
+    # The learner's CPU per 3 s roll-out on the bus, less what it burns idle over that time
+    # (polling threads, Zenoh): its marginal cost per roll-out when it waits ~T_3s between events.
+    marginal_3s = {p: paths[p]["learner_cpu_s"] / n_total - idle_cpu_fraction * paths[p]["wall_s"] / n_total
+                   for p in ("bus1", "bus2")}
     capacity = {
         "t_3s_rollout_ms": 1e3 * t3,
+        "learner_cpu_ms_per_3s_rollout_minus_idle": {p: 1e3 * v for p, v in marginal_3s.items()},
+        "workers_per_learner_from_3s_learner_cpu": {p: t3 / v if v > 0 else float("inf")
+                                                    for p, v in marginal_3s.items()},
         "workers_per_learner_from_overhead": t3 / overhead_s if overhead_s > 0 else float("inf"),
         "workers_per_learner_from_learner_cpu": t3 / learner_cpu_per if learner_cpu_per > 0 else float("inf"),
         "workers_per_router_from_router_cpu": t3 / router_cpu_per if router_cpu_per > 0 else float("inf"),
@@ -653,6 +675,8 @@ def main() -> int:
     print("steal (cores) per path: " + ", ".join(f"{p} {paths[p]['steal_cores']:.3f}" for p in PATHS))
     print(f"idle learner (bus evaluator open, nothing to do): {100 * idle_cpu_fraction:.2f} % of a core")
     print(f"evaluator counters during the timed batches: {counters_timed}; warm-up batches: {warmups}")
+    if any(counters_timed.values()):
+        print("WARNING: re-dispatched, duplicate or rejected results in timed batches: the bus timings include them")
     print(f"roll-outs per worker process (warm-ups and light part included): {served}")
     print()
     print(f"light task ({light.n_steps} control steps, {n_light} roll-outs each, batches of {LK}, interleaved):")
@@ -670,10 +694,13 @@ def main() -> int:
     print(f"\nothers' CPU during the light part: {light_others_cores:.2f} cores busy")
     print()
     print(f"workers one learner can keep busy on the 3 s task (T_3s = {capacity['t_3s_rollout_ms']:.2f} ms): "
-          f"T_3s / overhead = {capacity['workers_per_learner_from_overhead']:.0f} (lower bound); "
+          f"T_3s / overhead = {capacity['workers_per_learner_from_overhead']:.0f} "
+          f"({'a lower bound' if worker_slots == 1 else 'overhead and learner work overlap with 2+ slots'}); "
           f"T_3s / learner CPU = {capacity['workers_per_learner_from_learner_cpu']:.0f}; "
           f"router: T_3s / router CPU = {capacity['workers_per_router_from_router_cpu']:.0f}; "
           f"T_3s / (T_3s + overhead) = {100 * capacity['worker_utilisation_3s_if_overhead_serial']:.1f} %")
+    print("learner CPU per 3 s roll-out on the bus less its idle burn: "
+          + ", ".join(f"{p} {1e3 * v:.2f} ms (T_3s / that = {t3 / v:.0f} workers)" for p, v in marginal_3s.items()))
 
     args.out.parent.mkdir(parents=True, exist_ok=True)
     out = {

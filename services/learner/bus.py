@@ -110,6 +110,7 @@ class BusEvaluator:
         self.status = status
         self.inbox: queue.Queue = queue.Queue()
         self.alive: set[str] = set()
+        self.gone: set[str] = set()  # tokens seen vanishing: a late credit must not revive them
         self.slots: dict[str, int] = {}
         # Batch numbers start from the clock (microseconds): a learner resumed on the same
         # run id never mistakes a result meant for its killed predecessor for one of its own.
@@ -250,8 +251,10 @@ class BusEvaluator:
             worker = keys.last(key)
             if payload:
                 self.alive.add(worker)
+                self.gone.discard(worker)  # back, e.g. reconnected after a router restart
                 return 0
             self.alive.discard(worker)
+            self.gone.add(worker)
             self.slots.pop(worker, None)
             for (index, attempt), (w, _) in list(in_flight.items()):
                 if w == worker:
@@ -270,6 +273,8 @@ class BusEvaluator:
                 self.rejected += 1
                 log.error("rejected a credit on %s naming worker %s", key, credit.worker_id)
                 return 0
+            if credit.worker_id in self.gone:
+                return 0  # sent before its token vanished, delivered after: the worker is dead
             self.slots[credit.worker_id] = credit.slots
             self.alive.add(credit.worker_id)  # a credit is a sign of life; liveliness confirms
             return 0
