@@ -124,8 +124,8 @@ def main(argv: list[str] | None = None) -> int:
         for rep in range(args.repeats):
             for name in times:
                 if name == "bus, 2 workers":
-                    status = Status(f"bench{rep}", task.name, "bayes-pi2", 0, "running", 0, args.updates, 0.0, 0.0,
-                                    0, 0, 0.0, 0, 0, 0, 0.0)
+                    status = Status.initial(f"bench{rep}", task.name, "bayes-pi2", max_updates=args.updates,
+                                            state="running")
                     trust = {k: v for k, v in (("verify_rate", args.verify_rate), ("verify_first", args.verify_first))
                              if v is not None}
                     evaluator = BusEvaluator(session, f"bench{rep}", task, BusConfig(**trust), status)

@@ -261,11 +261,7 @@ def _pool_rollout(weights: np.ndarray) -> np.ndarray:
 
 # ---------------------------------------------------------------------- timing
 def status_template(run_id: str, task: Task) -> Status:
-    return Status(
-        run_id=run_id, task=task.name, algorithm="benchmark", seed=0, state="starting", update=0, max_updates=0,
-        cost=float("nan"), via_point_error=float("nan"), workers_alive=0, rollouts=0, rollouts_per_second=0.0,
-        redispatched=0, duplicates=0, rejected=0, time=0.0,
-    )
+    return Status.initial(run_id, task.name, "benchmark")
 
 
 class ResultCounter:

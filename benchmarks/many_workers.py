@@ -90,8 +90,7 @@ def main(argv: list[str] | None = None) -> int:
             time.sleep(1.0)
         for label, config in (("trust checks on (defaults)", BusConfig()),
                               ("trust checks off", BusConfig(verify_first=0, verify_rate=0.0))):
-            status = Status(f"many{len(rows)}", light.name, "bench", 0, "running", 0, 0, 0.0, 0.0,
-                            0, 0, 0.0, 0, 0, 0, 0.0)
+            status = Status.initial(f"many{len(rows)}", light.name, "bench", state="running")
             bus = BusEvaluator(session, f"many{len(rows)}", light, config, status)
             weights = start[None, :] + 0.05 * rng.standard_normal((args.batch, start.size))
             for _ in range(3):  # warm-up: every worker fetches the task and is measured

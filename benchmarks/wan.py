@@ -103,7 +103,7 @@ def run_scenario(spec: str, hosts: dict, task, demos, updates: int, tmp: Path, t
         session = open_session(TransportConfig(connect=(f"tcp/127.0.0.1:{port}",)))
         try:
             time.sleep(1.0 + 2 * max((hosts[p].rtt for p in parts if p != "local"), default=0.0))
-            status = Status(tag, task.name, "bayes-pi2", 0, "running", 0, updates, 0.0, 0.0, 0, 0, 0.0, 0, 0, 0, 0.0)
+            status = Status.initial(tag, task.name, "bayes-pi2", max_updates=updates, state="running")
             bus = BusEvaluator(session, tag, task, BusConfig(), status)
             if len(bus.alive) != len(parts):
                 raise RuntimeError(f"{spec}: {len(bus.alive)} of {len(parts)} workers seen alive")

@@ -39,7 +39,7 @@ def test_soak_16_workers_10000_rollouts(services, tmp_path):
     workers = [services.worker(f"w{i}") for i in range(N_WORKERS)]
     router = services.procs[0][0]
     session = open_session(TransportConfig(connect=(services.endpoint,)))
-    status = Status("soak", task.name, "none", 0, "running", 0, 0, 0.0, 0.0, 0, 0, 0.0, 0, 0, 0, 0.0)
+    status = Status.initial("soak", task.name, "none", state="running")
     # Backup tasks off: this test counts that nothing at all is sent twice (with them on,
     # idle workers duplicate stragglers by design, and the duplicates are never accepted).
     evaluator = BusEvaluator(session, "soak", task, BusConfig(rollout_timeout=30, backup_tasks=False), status)

@@ -23,14 +23,12 @@ from typing import Sequence
 
 import numpy as np
 
-from skillbus.costs import CostResult
 from skillbus.dispatch import DispatchConfig, Dispatcher, Fail, Quarantine, Send, Verify
 from skillbus.errors import SkillbusError, UsageError
 from skillbus.messages import Credit, Job, MessageError, Result, Status, TaskBlob, decode, encode
-from skillbus.rollout import RolloutResult, rollout
+from skillbus.rollout import RolloutResult, fingerprint, from_message, rollout
 from skillbus.task import Task
 from skillbus.transport import keys, put, serve_queries, subscribe_liveliness_to_queue, subscribe_to_queue
-from skillbus.ur5 import Execution
 
 __all__ = ["BusConfig", "BusEvaluator", "NoWorkersError", "RolloutFailedError", "fingerprint"]
 
@@ -87,36 +85,6 @@ class BusConfig:
         return DispatchConfig(rollout_timeout=self.rollout_timeout, max_attempts=self.max_attempts,
                               verify_first=self.verify_first, verify_rate=self.verify_rate,
                               backup_tasks=self.backup_tasks, seed=seed)
-
-
-def fingerprint(per_step: np.ndarray, parts: dict, via_point_error: np.ndarray, tracking_error: float,
-                stop: dict | None) -> str:
-    """SHA-256 of a roll-out result's numbers: equal fingerprints, bit-identical results."""
-    h = hashlib.sha256()
-    for arr in (per_step, via_point_error):
-        a = np.ascontiguousarray(np.asarray(arr, dtype="<f8"))
-        h.update(repr(a.shape).encode())
-        h.update(a.tobytes())
-    h.update(repr(sorted((k, float(v).hex()) for k, v in parts.items())).encode())
-    h.update(float(tracking_error).hex().encode())
-    h.update(repr(None if stop is None else sorted(stop.items())).encode())
-    return h.hexdigest()
-
-
-def _rollout_fingerprint(r: RolloutResult) -> str:
-    return fingerprint(r.cost.per_step, r.cost.parts, r.cost.via_point_error, r.tracking_error,
-                       None if r.stop is None else r.stop.to_dict())
-
-
-def _to_rollout(result: Result) -> RolloutResult:
-    cost = CostResult(per_step=result.per_step, parts=dict(result.parts), via_point_error=result.via_point_error)
-    execution = q_cmd = None
-    if result.execution is not None:
-        e = result.execution
-        execution = Execution(t=e["t"], q=e["q"], qd=e["qd"], qdd=e["qdd"], torque=e["torque"], stop=result.stop)
-        q_cmd = e["q_commanded"]
-    return RolloutResult(cost=cost, tracking_error=result.tracking_error, execution=execution, q_commanded=q_cmd,
-                         stop=result.stop)
 
 
 class BusEvaluator:
@@ -362,7 +330,7 @@ class BusEvaluator:
         if tag == "reference":
             index, r = payload
             if int(key) == self.batch:
-                self._apply(d.on_reference(index, _rollout_fingerprint(r), r, now))
+                self._apply(d.on_reference(index, fingerprint(r), r, now))
             return
         if tag == "check_failed":
             raise RolloutFailedError(f"the in-process check of roll-out {key} failed: {payload}")
@@ -405,9 +373,8 @@ class BusEvaluator:
             return
         if not ok:
             log.error("roll-out %d/%d failed on %s: %s", result.batch, result.index, result.worker_id, error)
-        fp = fingerprint(result.per_step, result.parts, result.via_point_error, result.tracking_error,
-                         None if result.stop is None else result.stop.to_dict()) if ok else ""
+        rolled = from_message(result) if ok else None
+        fp = fingerprint(rolled) if rolled is not None else ""
         actions = d.on_result(result.worker_id, result.batch, result.index, result.attempt, ok, error, fp,
-                              _to_rollout(result) if ok else None, now, result.rollout_seconds,
-                              result.held_seconds)
+                              rolled, now, result.rollout_seconds, result.held_seconds)
         self._apply(actions)

@@ -340,12 +340,7 @@ def run(cfg: LearnConfig) -> Path:
         # worker is sent the task: the solved task is the one the run learns (and resumes).
         task = _solve_cartesian(task, demos, writer)
         if cfg.distributed:
-            status = Status(
-                run_id=Path(out).name, task=task.name, algorithm=cfg.algorithm, seed=cfg.seed, state="starting",
-                update=0, max_updates=max_updates, cost=float("nan"), via_point_error=float("nan"),
-                workers_alive=0, rollouts=0, rollouts_per_second=0.0, redispatched=0, duplicates=0, rejected=0,
-                time=0.0,
-            )
+            status = Status.initial(Path(out).name, task.name, cfg.algorithm, cfg.seed, max_updates)
             evaluator = BusEvaluator(session, Path(out).name, task, cfg.bus, status)
         if cfg.rerun:
             viz = _RunViz(cfg, task, Path(out), demos)

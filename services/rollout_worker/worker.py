@@ -34,7 +34,7 @@ import numpy as np
 from skillbus.errors import UsageError
 from skillbus.fpenv import describe as describe_float
 from skillbus.messages import LIMITS, Credit, Job, MessageError, Result, TaskBlob, decode, encode
-from skillbus.rollout import rollout
+from skillbus.rollout import rollout, to_message
 from skillbus.task import Task, TaskError, parse_task
 from skillbus.transport import (
     LARGE_MESSAGE_BYTES,
@@ -228,18 +228,10 @@ class _Worker:
             log.debug("traceback of the failed job %s/%d/%d:", job.run_id, job.batch, job.index, exc_info=True)
             self._reply_error(job.run_id, job.batch, job.index, job.attempt, str(exc))
             return
-        execution = None
-        if job.keep_execution:
-            ex = r.execution
-            if ex is None:  # rollout(keep_execution=True) always returns it
-                raise RuntimeError(f"roll-out {job.run_id}/{job.batch}/{job.index} returned no execution")
-            execution = {"t": ex.t, "q_commanded": r.q_commanded, "q": ex.q, "qd": ex.qd, "qdd": ex.qdd, "torque": ex.torque}
-        result = Result(
-            run_id=job.run_id, batch=job.batch, index=job.index, attempt=job.attempt,
-            worker_id=self.worker_id, ok=True, per_step=r.cost.per_step, parts=r.cost.parts,
-            via_point_error=r.cost.via_point_error, tracking_error=r.tracking_error,
-            rollout_seconds=elapsed, execution=execution, stop=r.stop, held_seconds=held,
-        )
+        if job.keep_execution and r.execution is None:  # rollout(keep_execution=True) always returns it
+            raise RuntimeError(f"roll-out {job.run_id}/{job.batch}/{job.index} returned no execution")
+        result = to_message(r, job.run_id, job.batch, job.index, job.attempt, self.worker_id,
+                            rollout_seconds=elapsed, held_seconds=held)
         payload = encode(result)
         put(self.session, keys.result(job.run_id), payload)
         self._remember(job_id, payload)

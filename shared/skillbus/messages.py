@@ -374,6 +374,18 @@ class Status:
     backups: int = 0
     quarantined: tuple[str, ...] = ()
 
+    @classmethod
+    def initial(cls, run_id: str, task: str, algorithm: str = "", seed: int = 0, max_updates: int = 0,
+                state: str = "starting") -> "Status":
+        """The status of a run before its first roll-out: no cost yet (NaN), every count 0."""
+        if state not in STATUS_STATES:
+            raise ValueError(f"state {state!r}, expected one of {', '.join(STATUS_STATES)}")
+        return cls(
+            run_id=run_id, task=task, algorithm=algorithm, seed=seed, state=state, update=0,
+            max_updates=max_updates, cost=float("nan"), via_point_error=float("nan"), workers_alive=0,
+            rollouts=0, rollouts_per_second=0.0, redispatched=0, duplicates=0, rejected=0, time=0.0,
+        )
+
     def to_wire(self) -> dict:
         d = {f.name: getattr(self, f.name) for f in fields(self)}
         d["quarantined"] = list(self.quarantined)

@@ -13,17 +13,20 @@ result (tests/test_ur5.py checks this bit for bit, in one and in two processes).
 from __future__ import annotations
 
 import functools
+import hashlib
 from dataclasses import dataclass
 
 import numpy as np
 
 from .costs import CostResult, via_point_cost
+from .messages import EXECUTION_FIELDS, Result
 from .profiles import ProtectiveStop, SimConfig
 from .promp import BasisFunctions
 from .task import Task
 from .ur5 import Execution, UR5Sim
 
-__all__ = ["RolloutResult", "rollout", "commanded_trajectory", "simulator"]
+__all__ = ["RolloutResult", "rollout", "commanded_trajectory", "simulator", "to_message", "from_message",
+           "fingerprint"]
 
 _SIMULATORS: dict[SimConfig, UR5Sim] = {}
 
@@ -59,6 +62,60 @@ class RolloutResult:
     execution: Execution | None = None
     q_commanded: np.ndarray | None = None
     stop: ProtectiveStop | None = None
+
+
+def fingerprint(r: RolloutResult) -> str:
+    """SHA-256 of a roll-out's numbers (cost per step and parts, via-point errors, tracking
+    error, protective stop): equal fingerprints, bit-identical results. The learner's trust
+    checks compare these (skillbus.dispatch)."""
+    h = hashlib.sha256()
+    for arr in (r.cost.per_step, r.cost.via_point_error):
+        a = np.ascontiguousarray(np.asarray(arr, dtype="<f8"))
+        h.update(repr(a.shape).encode())
+        h.update(a.tobytes())
+    h.update(repr(sorted((k, float(v).hex()) for k, v in r.cost.parts.items())).encode())
+    h.update(float(r.tracking_error).hex().encode())
+    h.update(repr(None if r.stop is None else sorted(r.stop.to_dict().items())).encode())
+    return h.hexdigest()
+
+
+def to_message(r: RolloutResult, run_id: str, batch: int, index: int, attempt: int, worker_id: str,
+               rollout_seconds: float = 0.0, held_seconds: float = 0.0) -> Result:
+    """The worker's answer (skillbus.messages.Result, ok) carrying roll-out ``r``.
+
+    The execution travels only if ``r`` kept it. The one place a RolloutResult becomes a
+    message; :func:`from_message` is its inverse (tests/test_messages.py checks the
+    round trip bit for bit).
+    """
+    execution = None
+    if r.execution is not None:
+        ex = r.execution
+        if r.q_commanded is None:
+            raise ValueError("a roll-out that kept its execution has no q_commanded; expected both or neither")
+        execution = {"t": ex.t, "q_commanded": r.q_commanded, "q": ex.q, "qd": ex.qd, "qdd": ex.qdd,
+                     "torque": ex.torque}
+    return Result(
+        run_id=run_id, batch=batch, index=index, attempt=attempt, worker_id=worker_id, ok=True,
+        per_step=r.cost.per_step, parts=r.cost.parts, via_point_error=r.cost.via_point_error,
+        tracking_error=r.tracking_error, rollout_seconds=rollout_seconds, execution=execution, stop=r.stop,
+        held_seconds=held_seconds,
+    )
+
+
+def from_message(result: Result) -> RolloutResult:
+    """The roll-out an ok Result reports (the inverse of :func:`to_message`)."""
+    if not result.ok:
+        raise ValueError(f"result {result.run_id}/{result.batch}/{result.index} is an error ({result.error}), "
+                         "expected an ok result")
+    cost = CostResult(per_step=result.per_step, parts=dict(result.parts), via_point_error=result.via_point_error)
+    execution = q_cmd = None
+    if result.execution is not None:
+        e = result.execution
+        assert set(e) == set(EXECUTION_FIELDS)  # Result.from_wire checks it
+        execution = Execution(t=e["t"], q=e["q"], qd=e["qd"], qdd=e["qdd"], torque=e["torque"], stop=result.stop)
+        q_cmd = e["q_commanded"]
+    return RolloutResult(cost=cost, tracking_error=result.tracking_error, execution=execution, q_commanded=q_cmd,
+                         stop=result.stop)
 
 
 @functools.lru_cache(maxsize=16)
