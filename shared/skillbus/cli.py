@@ -13,8 +13,6 @@ import logging
 import sys
 import traceback
 
-import numpy as np
-
 from .errors import SkillbusError
 
 __all__ = ["main", "build_parser", "LOG_FORMAT"]
@@ -31,54 +29,18 @@ def _cmd_learn(args: argparse.Namespace) -> int:
 
 
 def _cmd_check(args: argparse.Namespace) -> int:
-    """Validate a task file and check its poses against the UR5 model."""
+    """Validate a task file and check its poses against the UR5 model (skillbus.taskcheck)."""
     from .task import load_task
-    from .ur5 import JOINT_NAMES, UR5Sim, joint_limits
+    from .taskcheck import check_task
 
     task = load_task(args.task, profile=args.profile)
-    limits = dict(joint_limits())
-    if task.sim.is_ur:  # the profile's speed limit (180 deg/s on a UR5), below the URDF's 3.15 rad/s
-        limits["velocity"] = np.minimum(limits["velocity"], task.sim.max_joint_speed)
     print(f"task '{task.name}' ({args.task}) is valid; digest {task.digest()[:16]}; profile {task.sim.profile}")
     print(f"  {task.description}")
-    problems = 0
-    if task.has_cartesian:
-        from .cartesian import check_report
-
-        task, lines, problems = check_report(task)
-        for line in lines:
-            print(f"  {line}")
-    poses = [("start", 0.0, np.array(task.skill.start))]
-    poses += [(f"via-point {i}", v.time, v.q) for i, v in enumerate(task.via_points)]
-    poses += [("goal", task.skill.duration, np.array(task.skill.goal))]
-    if not task.resolved:  # a Cartesian via-point had no solution: its legs cannot be timed
-        poses = [p for p in poses if np.all(np.isfinite(p[2]))]
-    with UR5Sim() as sim:
-        for name, t, q in poses:
-            check = sim.check_configuration(q)
-            pos, _ = sim.flange_pose(q)
-            notes = []
-            if not check["within_limits"]:
-                notes.append("outside the joint limits")
-            if check["self_collisions"]:
-                notes.append(f"self-collision {check['self_collisions']}")
-            if check["floor_penetration"] > 0:
-                notes.append(f"{check['lowest_link']} {check['floor_penetration']:.3f} m below the base plane")
-            problems += bool(notes)
-            print(f"  {name:12s} t={t:4.2f} s  flange ({pos[0]:+.3f}, {pos[1]:+.3f}, {pos[2]:+.3f}) m  "
-                  + ("; ".join(notes) if notes else "ok"))
-    # Average joint speed each leg needs, against the URDF's velocity limits.
-    for (a, ta, qa), (b, tb, qb) in zip(poses[:-1], poses[1:]):
-        speed = np.abs(qb - qa) / max(tb - ta, 1e-9)
-        worst = int(np.argmax(speed / limits["velocity"]))
-        flag = ""
-        if speed[worst] > limits["velocity"][worst]:
-            flag = "  exceeds the velocity limit"
-            problems += 1
-        print(f"  {a} -> {b}: mean speed up to {speed[worst]:.2f} rad/s on {JOINT_NAMES[worst]}"
-              f" (limit {limits['velocity'][worst]:.2f}){flag}")
-    print(f"{problems} problem(s) found")
-    return 1 if problems and args.strict else 0
+    report = check_task(task)
+    for line in report.lines():
+        print(f"  {line}")
+    print(f"{report.problems} problem(s) found")
+    return 1 if report.problems and args.strict else 0
 
 
 def _cmd_router(args: argparse.Namespace) -> int:
