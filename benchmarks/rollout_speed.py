@@ -65,6 +65,7 @@ from skillbus.learning import imitate, task_demos
 from skillbus.rollout import commanded_trajectory, rollout, simulator
 from skillbus.task import load_task
 from skillbus.ur5 import UR5Sim
+from skillbus.ur5_model import N_JOINTS
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "benchmarks" / "results" / "rollout_speed.json"
@@ -104,8 +105,8 @@ def make_bare(task, q_cmd: np.ndarray, qd_sent: np.ndarray):
     start = [float(x) for x in task.skill.start]
     targets = [tuple(float(x) for x in row) for row in q_cmd[1:]]
     forces = [float(x) for x in sim.effort]
-    kp = [task.sim.position_gain] * 6
-    kd = [task.sim.velocity_gain] * 6
+    kp = [task.sim.position_gain] * N_JOINTS
+    kd = [task.sim.velocity_gain] * N_JOINTS
     n_sub = task.sim.physics_substeps
     n_control = q_cmd.shape[0] - 1
     control = pybullet.setJointMotorControlArray

@@ -29,6 +29,7 @@ from skillbus.messages import Credit, Job, MessageError, Result, Status, TaskBlo
 from skillbus.rollout import RolloutResult, fingerprint, from_message, rollout
 from skillbus.task import Task
 from skillbus.transport import keys, put, serve_queries, subscribe_liveliness_to_queue, subscribe_to_queue
+from skillbus.ur5_model import N_JOINTS
 
 __all__ = ["BusConfig", "BusEvaluator", "NoWorkersError", "RolloutFailedError", "fingerprint"]
 
@@ -360,7 +361,7 @@ class BusEvaluator:
         ok, error = result.ok, result.error
         problem = ""
         if ok and (result.per_step.shape != (self.task.n_steps,)
-                   or result.via_point_error.shape != (len(self.task.via_points), 6)):
+                   or result.via_point_error.shape != (len(self.task.via_points), N_JOINTS)):
             problem = (f"result has per_step {result.per_step.shape} and via_point_error "
                        f"{result.via_point_error.shape}, expected ({self.task.n_steps},) and "
                        f"({len(self.task.via_points)}, 6)")

@@ -36,6 +36,7 @@ from typing import Any, Sequence
 import numpy as np
 
 from .task import CartesianTarget, Task, TaskError, parse_task
+from .ur5_model import N_JOINTS
 
 __all__ = [
     "CartesianError",
@@ -113,7 +114,7 @@ class Kinematics:
 
     def positions(self, q: np.ndarray) -> np.ndarray:
         """Tool positions of configurations (n, 6) -> (n, 3)."""
-        p, quat = self.sim.flange_pose(np.asarray(q, dtype=float).reshape(-1, 6))
+        p, quat = self.sim.flange_pose(np.asarray(q, dtype=float).reshape(-1, N_JOINTS))
         R = np.array([self._pb.getMatrixFromQuaternion(x) for x in quat]).reshape(-1, 3, 3)
         return p + R @ self.offset
 
@@ -125,8 +126,8 @@ class Kinematics:
         # calculateJacobian's point is in the link's centre-of-mass frame; tool0 has no
         # inertia, so that is the flange frame (tests/test_cartesian.py checks it against
         # finite differences).
-        lin, ang = pb.calculateJacobian(sim.robot, sim.flange_index, self.offset.tolist(), joints, [0.0] * 6,
-                                        [0.0] * 6, physicsClientId=sim._client)
+        lin, ang = pb.calculateJacobian(sim.robot, sim.flange_index, self.offset.tolist(), joints, [0.0] * N_JOINTS,
+                                        [0.0] * N_JOINTS, physicsClientId=sim._client)
         return np.array(lin, dtype=float), np.array(ang, dtype=float)
 
     def pybullet_ik(self, position: np.ndarray, R: np.ndarray | None, rest: np.ndarray) -> np.ndarray:
@@ -149,7 +150,7 @@ class Kinematics:
         if quat is not None:
             kwargs["targetOrientation"] = quat
         q = pb.calculateInverseKinematics(sim.robot, sim.flange_index, flange.tolist(), **kwargs)
-        return np.clip(np.array(q[:6], dtype=float), self.lower, self.upper)
+        return np.clip(np.array(q[:N_JOINTS], dtype=float), self.lower, self.upper)
 
 
 @dataclass(frozen=True)
@@ -219,9 +220,9 @@ def solve_via_point(kin: Kinematics, index: int, time: float, target: CartesianT
     mean = np.asarray(mean, dtype=float)
     cov = np.asarray(cov, dtype=float)
     jitter = 1e-12 * max(1.0, float(np.trace(cov)))
-    P = np.linalg.inv(cov + jitter * np.eye(6))
+    P = np.linalg.inv(cov + jitter * np.eye(N_JOINTS))
     P = 0.5 * (P + P.T)
-    scale = 1.0 / max(1.0, float(np.trace(P)) / 6)  # objective of order 1: SLSQP's tolerances are absolute
+    scale = 1.0 / max(1.0, float(np.trace(P)) / N_JOINTS)  # objective of order 1: SLSQP's tolerances are absolute
 
     def objective(q):
         d = q - mean

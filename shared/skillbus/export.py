@@ -77,7 +77,7 @@ from .errors import SkillbusError
 from .files import atomic_write
 from .profiles import GAIN_RANGE, LOOKAHEAD_RANGE, profile_defaults
 from .promp import BasisFunctions, trajectory
-from .ur5_model import JOINT_NAMES, joint_limits
+from .ur5_model import JOINT_NAMES, N_JOINTS, joint_limits
 
 __all__ = [
     "FORMATS",
@@ -352,9 +352,9 @@ def load_trajectory(run: str | Path, rate: float = 125.0, best: bool = False,
         raise ExportError(f"{run}/result.npz has no {key}")
     weights = np.asarray(arrays[key], dtype=float)
     n_basis = task.promp.n_basis
-    if weights.shape != (6 * n_basis,) or not np.all(np.isfinite(weights)):
+    if weights.shape != (N_JOINTS * n_basis,) or not np.all(np.isfinite(weights)):
         raise ExportError(f"{run}/result.npz: {key} have shape {weights.shape} or non-finite values, "
-                          f"expected {6 * n_basis} finite weights")
+                          f"expected {N_JOINTS * n_basis} finite weights")
     summary = meta.get("best" if best else "final") or {}
     stop = summary.get("protective_stop")
     if stop:
@@ -365,7 +365,7 @@ def load_trajectory(run: str | Path, rate: float = 125.0, best: bool = False,
     if not best:
         # The stored commanded trajectory is this computation on the task's grid: a
         # mismatch means result.npz was not written by this skillbus, or was edited.
-        q_task, _, _ = trajectory(basis, weights, task.time_grid(), 6)
+        q_task, _, _ = trajectory(basis, weights, task.time_grid(), N_JOINTS)
         stored = arrays.get("q_commanded")
         if stored is None or stored.shape != q_task.shape or not np.allclose(stored, q_task, rtol=0, atol=1e-9):
             raise ExportError(f"{run}/result.npz: the final weights do not give the stored q_commanded; "
@@ -375,7 +375,7 @@ def load_trajectory(run: str | Path, rate: float = 125.0, best: bool = False,
         raise ExportError(f"{task.skill.duration:g} s x {time_scale:g} at {rate:g} Hz makes {n} samples, expected at "
                           f"most {MAX_SAMPLES}: lower --rate or --time-scale")
     t = np.arange(n) * (1.0 / rate)  # as Task.time_grid(): at the task's rate, its grid bit for bit
-    q, qd, _ = trajectory(basis, weights, t / time_scale if time_scale != 1.0 else t, 6)
+    q, qd, _ = trajectory(basis, weights, t / time_scale if time_scale != 1.0 else t, N_JOINTS)
     qd = qd / time_scale
     q_text, qd_text = _fixed(q), _fixed(qd)
     update = int(summary.get("update", 0)) if best else int(meta.get("updates", 0))

@@ -29,6 +29,8 @@ import math
 from dataclasses import asdict, dataclass, fields
 from typing import Any
 
+from .ur5_model import N_JOINTS
+
 __all__ = ["PROFILES", "SimConfig", "ProtectiveStop", "profile_defaults", "STOP_REASONS"]
 
 #: Names of the execution profiles, ``[sim] profile`` in a task file.
@@ -186,8 +188,8 @@ class SimConfig:
     payload_mass: float = 0.0
     payload_com: tuple[float, float, float] = (0.0, 0.0, 0.0)
     payload_declared_mass: float = 0.0
-    viscous_friction: tuple[float, ...] = (0.0,) * 6
-    coulomb_friction: tuple[float, ...] = (0.0,) * 6
+    viscous_friction: tuple[float, ...] = (0.0,) * N_JOINTS
+    coulomb_friction: tuple[float, ...] = (0.0,) * N_JOINTS
     friction_compensation: float = 0.0
     max_joint_speed: float = math.inf
     max_joint_acceleration: float = math.inf
@@ -233,8 +235,8 @@ class SimConfig:
             if not (math.isfinite(v) and 0 <= v <= 10.0):
                 raise ValueError(f"sim.{name} is {v!r}, expected a mass in [0, 10] kg (the UR5 carries 5 kg)")
         _vector(self.payload_com, "payload_com", 3, bound=0.5)
-        _vector(self.viscous_friction, "viscous_friction", 6, bound=100.0)
-        _vector(self.coulomb_friction, "coulomb_friction", 6, bound=100.0)
+        _vector(self.viscous_friction, "viscous_friction", N_JOINTS, bound=100.0)
+        _vector(self.coulomb_friction, "coulomb_friction", N_JOINTS, bound=100.0)
         if not (math.isfinite(self.friction_compensation) and 0.0 <= self.friction_compensation <= 1.0):
             raise ValueError(f"sim.friction_compensation is {self.friction_compensation!r}, expected a fraction in [0, 1]")
         for name in ("max_joint_speed", "max_joint_acceleration"):

@@ -24,6 +24,7 @@ from .profiles import ProtectiveStop, SimConfig
 from .promp import BasisFunctions
 from .task import Task
 from .ur5 import Execution, UR5Sim
+from .ur5_model import N_JOINTS
 
 __all__ = ["RolloutResult", "rollout", "commanded_trajectory", "simulator", "to_message", "from_message",
            "fingerprint"]
@@ -132,10 +133,10 @@ def commanded_trajectory(task: Task, weights: np.ndarray):
     """q, qd, qdd commanded by ``weights`` at the task's control times, each (n_steps, 6)."""
     weights = np.asarray(weights, dtype=float)
     n_basis = task.promp.n_basis
-    if weights.shape != (6 * n_basis,):
-        raise ValueError(f"weights have shape {weights.shape}, expected ({6 * n_basis},)")
+    if weights.shape != (task.n_weights,):
+        raise ValueError(f"weights have shape {weights.shape}, expected ({task.n_weights},)")
     psi, psi1, psi2 = _basis_matrices(n_basis, task.skill.duration, task.n_steps, task.sim.control_rate)
-    W = weights.reshape(6, n_basis).T
+    W = weights.reshape(N_JOINTS, n_basis).T
     return psi @ W, psi1 @ W, psi2 @ W
 
 
@@ -145,7 +146,7 @@ def rollout(task: Task, weights: np.ndarray, keep_execution: bool = False, sim: 
     Parameters
     ----------
     task : Task
-    weights : array, shape (6 * n_basis,)
+    weights : array, shape (task.n_weights,) = (N_JOINTS * n_basis,)
         Joint-major stacked ProMP weights.
     keep_execution : bool
         Keep the executed trajectory in the result (costly to ship over the bus).

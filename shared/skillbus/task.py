@@ -139,6 +139,11 @@ class Task:
         """Control steps of one roll-out, both ends included."""
         return int(round(self.skill.duration * self.sim.control_rate)) + 1
 
+    @property
+    def n_weights(self) -> int:
+        """ProMP weights of a policy: n_basis per joint, joint-major (the shape of a Job's weights)."""
+        return N_JOINTS * self.promp.n_basis
+
     @functools.cached_property
     def resolved(self) -> bool:
         """Every via-point has joints (no Cartesian one waits to be solved)."""

@@ -63,7 +63,16 @@ __all__ = [
 ]
 
 from .profiles import ProtectiveStop, SimConfig
-from .ur5_model import FLANGE_LINK, JOINT_NAMES, ModelError, joint_limits, payload_urdf, resolved_urdf, urdf_path
+from .ur5_model import (
+    FLANGE_LINK,
+    JOINT_NAMES,
+    N_JOINTS,
+    ModelError,
+    joint_limits,
+    payload_urdf,
+    resolved_urdf,
+    urdf_path,
+)
 
 _resolved_urdf = resolved_urdf  # the name the simulator uses
 
@@ -144,7 +153,7 @@ class UR5Sim:
             self.robot,
             self.joint_indices,
             pybullet.VELOCITY_CONTROL,
-            forces=[0.0] * 6,
+            forces=[0.0] * N_JOINTS,
             physicsClientId=c,
         )
         self._saved = pybullet.saveState(physicsClientId=c)
@@ -170,7 +179,7 @@ class UR5Sim:
     def _reset(self, q: np.ndarray, qd: np.ndarray | None = None) -> None:
         c = self._client
         pybullet.restoreState(self._saved, physicsClientId=c)
-        qd = np.zeros(6) if qd is None else qd
+        qd = np.zeros(N_JOINTS) if qd is None else qd
         for k, j in enumerate(self.joint_indices):
             pybullet.resetJointState(self.robot, j, float(q[k]), float(qd[k]), physicsClientId=c)
 
@@ -194,16 +203,16 @@ class UR5Sim:
         q_cmd = np.asarray(q_cmd, dtype=float)
         qd_cmd = np.asarray(qd_cmd, dtype=float)
         n_steps = q_cmd.shape[0]
-        if q_cmd.shape != (n_steps, 6) or qd_cmd.shape != (n_steps, 6):
-            raise ValueError(f"commands have shapes {q_cmd.shape}, {qd_cmd.shape}, expected (n, 6)")
+        if q_cmd.shape != (n_steps, N_JOINTS) or qd_cmd.shape != (n_steps, N_JOINTS):
+            raise ValueError(f"commands have shapes {q_cmd.shape}, {qd_cmd.shape}, expected (n, {N_JOINTS})")
         if self.config.is_ur:
             return self._execute_ur(q_cmd, np.asarray(start, dtype=float))
         c = self._client
         robot = self.robot
         joints = self.joint_indices
         forces = self.effort.tolist()
-        kp = [self.config.position_gain] * 6
-        kd = [self.config.velocity_gain] * 6
+        kp = [self.config.position_gain] * N_JOINTS
+        kd = [self.config.velocity_gain] * N_JOINTS
         substeps = range(self.config.physics_substeps)
         control = pybullet.setJointMotorControlArray
         step = pybullet.stepSimulation
@@ -226,14 +235,14 @@ class UR5Sim:
                 step(physicsClientId=c)
             rows.append(states(robot, joints, physicsClientId=c))
         # Each joint state is (position, velocity, reaction forces, applied torque).
-        n = len(rows) * 6
-        q = np.empty((n_steps, 6))
-        qd = np.zeros((n_steps, 6))
-        torque = np.zeros((n_steps, 6))
+        n = len(rows) * N_JOINTS
+        q = np.empty((n_steps, N_JOINTS))
+        qd = np.zeros((n_steps, N_JOINTS))
+        torque = np.zeros((n_steps, N_JOINTS))
         q[0] = start
-        q[1:] = np.fromiter((s[0] for row in rows for s in row), float, n).reshape(-1, 6)
-        qd[1:] = np.fromiter((s[1] for row in rows for s in row), float, n).reshape(-1, 6)
-        torque[1:] = np.fromiter((s[3] for row in rows for s in row), float, n).reshape(-1, 6)
+        q[1:] = np.fromiter((s[0] for row in rows for s in row), float, n).reshape(-1, N_JOINTS)
+        qd[1:] = np.fromiter((s[1] for row in rows for s in row), float, n).reshape(-1, N_JOINTS)
+        torque[1:] = np.fromiter((s[3] for row in rows for s in row), float, n).reshape(-1, N_JOINTS)
         qdd = _time_derivative(qd, self.config.control_dt)
         t = np.arange(n_steps) * self.config.control_dt
         return Execution(t=t, q=q, qd=qd, qdd=qdd, torque=torque)
@@ -287,7 +296,7 @@ class UR5Sim:
             v = qd_t[1 : last + 1]
             compensated = cfg.friction_compensation * (np.asarray(cfg.viscous_friction) * v + np.asarray(
                 cfg.coulomb_friction) * np.tanh(v * _COULOMB_SHARPNESS))
-            feedforward = (np.asarray(feedforward).reshape(-1, 6) + compensated).tolist()
+            feedforward = (np.asarray(feedforward).reshape(-1, N_JOINTS) + compensated).tolist()
         tanh = math.tanh
 
         self._reset(start)
@@ -305,9 +314,9 @@ class UR5Sim:
                 step(physicsClientId=c)
                 row = states(robot, joints, physicsClientId=c)
             rows.append((row, tau))
-        ex_q = np.empty((n_steps, 6))
-        ex_qd = np.zeros((n_steps, 6))
-        torque = np.zeros((n_steps, 6))
+        ex_q = np.empty((n_steps, N_JOINTS))
+        ex_qd = np.zeros((n_steps, N_JOINTS))
+        torque = np.zeros((n_steps, N_JOINTS))
         ex_q[0] = start
         if rows:
             ex_q[1 : last + 1] = [[s[0] for s in r] for r, _ in rows]
@@ -340,7 +349,7 @@ class UR5Sim:
         """
         q = np.asarray(q, dtype=float)
         single = q.ndim == 1
-        rows = q.reshape(-1, 6)
+        rows = q.reshape(-1, N_JOINTS)
         pos = np.empty((rows.shape[0], 3))
         quat = np.empty((rows.shape[0], 4))
         for i, row in enumerate(rows):
@@ -516,9 +525,9 @@ class _ControllerModel:
         ----------
         path : array, shape (n, 6)
         """
-        path = np.asarray(path, dtype=float).reshape(-1, 6)
+        path = np.asarray(path, dtype=float).reshape(-1, N_JOINTS)
         picks = np.unique(np.linspace(0, path.shape[0] - 1, min(samples, path.shape[0])).round().astype(int))
-        inertia = np.full(6, np.inf)
+        inertia = np.full(N_JOINTS, np.inf)
         for q in path[picks]:
             mass = np.array(pybullet.calculateMassMatrix(self.robot, q.tolist(), physicsClientId=self._client))
             inertia = np.minimum(inertia, 1.0 / np.diag(np.linalg.inv(mass)))
