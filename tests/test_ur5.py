@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -148,3 +149,36 @@ def test_check_configuration_finds_self_collision(sim):
     # Elbow folded fully back: the forearm runs into the upper arm.
     folded = np.array([0.0, -1.57, 3.1, 0.0, 0.0, 0.0])
     assert sim.check_configuration(folded)["self_collisions"]
+
+
+_PATHS = ("from skillbus.ur5_model import payload_urdf, resolved_urdf; "
+          "print(resolved_urdf()); print(payload_urdf(1.2, (0.0, 0.0, 0.05)))")
+
+
+def test_model_files_are_shared_by_processes_and_none_is_left_per_process(tmp_path):
+    env = {**os.environ, "TMPDIR": str(tmp_path)}
+    runs = [subprocess.run([sys.executable, "-c", _PATHS], env=env, capture_output=True, text=True, timeout=120)
+            for _ in range(3)]
+    assert all(r.returncode == 0 for r in runs), runs[0].stderr
+    paths = {tuple(r.stdout.split()) for r in runs}
+    assert len(paths) == 1  # every process names the same two files
+    (plain, payload), = paths
+    folder = Path(plain).parent
+    assert folder.parent == tmp_path and Path(payload).parent == folder
+    assert sorted(p.name for p in tmp_path.rglob("*")) == sorted([folder.name, Path(plain).name, Path(payload).name])
+    assert folder.stat().st_mode & 0o777 == 0o700
+    # Removed behind a process's back (a /tmp cleaner), the file is written again.
+    code = "import os; from skillbus.ur5_model import resolved_urdf as r; p = r(); os.unlink(p); assert r() == p; print(open(p).read()[:5])"
+    again = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120)
+    assert again.returncode == 0 and again.stdout.startswith("<"), again.stderr
+
+
+def test_a_model_folder_others_can_write_is_refused(tmp_path):
+    folder = tmp_path / f"skillbus-{os.getuid()}"
+    folder.mkdir()
+    folder.chmod(0o777)
+    env = {**os.environ, "TMPDIR": str(tmp_path)}
+    r = subprocess.run([sys.executable, "-c", _PATHS], env=env, capture_output=True, text=True, timeout=120)
+    assert r.returncode != 0
+    assert "that only it can write" in r.stderr and "set TMPDIR" in r.stderr
+    assert list(folder.iterdir()) == []

@@ -6,7 +6,9 @@ validators can know the robot without loading a physics engine.
 
 from __future__ import annotations
 
+import contextlib
 import functools
+import hashlib
 import importlib.metadata
 import os
 import tempfile
@@ -87,23 +89,23 @@ def joint_limits() -> dict[str, np.ndarray]:
     return {"lower": arr[:, 0], "upper": arr[:, 1], "velocity": arr[:, 2], "effort": arr[:, 3]}
 
 
-@functools.lru_cache(maxsize=1)
 def resolved_urdf() -> str:
-    """The URDF with ``package://`` mesh URIs made absolute, written once per process.
+    """Path of the URDF with ``package://`` mesh URIs made absolute (:func:`model_dir`).
 
-    PyBullet and Rerun's URDF loader both read it without a ROS package path.
+    PyBullet and Rerun's URDF loader both read it without a ROS package path. The file is
+    written again if something (a /tmp cleaner) removed it since the last call.
     """
+    return _model_file(_resolved_urdf_bytes(), "ur5")
+
+
+@functools.lru_cache(maxsize=1)
+def _resolved_urdf_bytes() -> bytes:
     text = urdf_path().read_text()
-    text = text.replace("package://", str(package_share()) + os.sep)
-    fd, name = tempfile.mkstemp(prefix="skillbus-ur5-", suffix=".urdf")
-    with os.fdopen(fd, "w") as f:
-        f.write(text)
-    return name
+    return text.replace("package://", str(package_share()) + os.sep).encode()
 
 
-@functools.lru_cache(maxsize=8)
 def payload_urdf(mass: float, com: tuple[float, float, float]) -> str:
-    """The resolved URDF with a tool payload fixed to the flange, written once per process.
+    """Path of the resolved URDF with a tool payload fixed to the flange (:func:`model_dir`).
 
     The payload is a link ``payload`` on a fixed joint at ``tool0`` with its centre of
     mass at ``com`` (m, flange frame) and the inertia of a 5 cm-radius solid sphere of
@@ -111,10 +113,14 @@ def payload_urdf(mass: float, com: tuple[float, float, float]) -> str:
     """
     if mass == 0.0:
         return resolved_urdf()
+    return _model_file(_payload_urdf_bytes(float(mass), tuple(float(c) for c in com)), "ur5-payload")
+
+
+@functools.lru_cache(maxsize=8)
+def _payload_urdf_bytes(mass: float, com: tuple[float, ...]) -> bytes:
     import xml.etree.ElementTree as ET
 
-    tree = ET.parse(resolved_urdf())
-    root = tree.getroot()
+    root = ET.fromstring(_resolved_urdf_bytes())
     inertia = 0.4 * mass * 0.05**2
     link = ET.SubElement(root, "link", name="payload")
     inertial = ET.SubElement(link, "inertial")
@@ -126,7 +132,42 @@ def payload_urdf(mass: float, com: tuple[float, float, float]) -> str:
     ET.SubElement(joint, "parent", link=FLANGE_LINK)
     ET.SubElement(joint, "child", link="payload")
     ET.SubElement(joint, "origin", xyz="0 0 0", rpy="0 0 0")
-    fd, name = tempfile.mkstemp(prefix="skillbus-ur5-payload-", suffix=".urdf")
-    with os.fdopen(fd, "wb") as f:
-        tree.write(f)
-    return name
+    return ET.tostring(root)  # the bytes ElementTree.write gave before
+
+
+def model_dir() -> Path:
+    """This user's folder of generated model files (``<tmp>/skillbus-<uid>``, mode 0700).
+
+    The files in it are named by their content's hash, so every process of one install
+    shares one file per model and none is left behind per process (before 2026-12-17 each
+    process wrote its own temporary URDF and never removed it: a worker machine's /tmp
+    collected one per start).
+    """
+    uid = os.getuid() if hasattr(os, "getuid") else 0
+    path = Path(tempfile.gettempdir()) / f"skillbus-{uid}"
+    path.mkdir(mode=0o700, exist_ok=True)
+    st = path.lstat()
+    if hasattr(os, "getuid") and (not path.is_dir() or path.is_symlink() or st.st_uid != uid or st.st_mode & 0o022):
+        raise ModelError(f"{path} is not a folder of this user's (uid {uid}) that only it can write; "
+                         "expected skillbus to own it: remove it, or set TMPDIR to another folder")
+    return path
+
+
+def _model_file(data: bytes, stem: str) -> str:
+    """Path of a file holding ``data`` in :func:`model_dir`, written atomically if missing."""
+    path = model_dir() / f"{stem}-{hashlib.sha256(data).hexdigest()[:16]}.urdf"
+    try:
+        if path.read_bytes() == data:
+            return str(path)
+    except FileNotFoundError:
+        pass
+    fd, tmp = tempfile.mkstemp(prefix=f".{stem}-", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+        os.replace(tmp, path)  # atomic: a process that reads it sees all of one file
+    except BaseException:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(tmp)
+        raise
+    return str(path)
