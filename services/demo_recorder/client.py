@@ -34,24 +34,26 @@ from __future__ import annotations
 
 import argparse
 import builtins
-import json
 import logging
 import os
 import queue
 import signal
 import threading
 import time
+from contextlib import contextmanager
 from pathlib import Path
-from typing import Sequence
+from typing import Callable, Iterator, Sequence
 
 import numpy as np
 
+from skillbus.demo_convert import item_from_raw, raw_from_demo, raw_from_item
 from skillbus.demo_io import (
     FORMATS,
+    UNITS,
+    WRITE_FORMATS,
     DemoError,
     RawDemo,
     check_demo,
-    line_runs,
     read_demo_file,
     to_radians,
     write_demo_file,
@@ -83,8 +85,7 @@ from skillbus.rosbag_io import (
 )
 from skillbus.task import load_task
 from skillbus.transport import add_transport_args, keys, open_session, subscribe_to_queue, transport_from_args
-
-from .recorder import raw_from_item
+from skillbus.ur5_model import N_JOINTS
 
 __all__ = ["RecorderClient", "RecorderError", "add_arguments", "run_command", "fetch_skill_demos"]
 
@@ -93,14 +94,6 @@ log = logging.getLogger("skillbus.demos")
 
 class RecorderError(SkillbusError, RuntimeError):
     """The recorder refused a request or did not answer."""
-
-
-def item_from_raw(raw: RawDemo) -> DemoItem:
-    meta = {k: v for k, v in raw.meta.items() if k != "lines"}
-    if raw.meta.get("lines") is not None:  # compact, so that the recorder's warnings name file lines
-        meta["line_runs"] = line_runs(raw.meta["lines"])
-    return DemoItem(source=raw.source, fmt=raw.fmt, units=raw.units, t=raw.t, q=raw.q,
-                    meta_json=json.dumps(meta, default=str))
 
 
 class RecorderClient:
@@ -150,7 +143,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     p = sub.add_parser("import", help="import demonstration files (UR RTDE CSV, CSV, JSON, NPZ) and ROS bags")
     p.add_argument("files", nargs="+", type=Path)
     p.add_argument("--skill", required=True)
-    p.add_argument("--units", choices=("rad", "deg"), default=None, help="units of generic CSV files without a '# units:' line")
+    p.add_argument("--units", choices=UNITS, default=None, help="units of generic CSV files without a '# units:' line")
     p.add_argument("--format", choices=FORMATS, default="auto", dest="fmt")
     bags = p.add_argument_group("ROS bags", "a rosbag2 directory (sqlite3 or MCAP), its .db3 or .mcap file, or a "
                                 "ROS 1 .bag; sensor_msgs/JointState of the UR5's joints (docs/demos.md)")
@@ -208,7 +201,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     p = sub.add_parser("export", help="write one demonstration to a file")
     p.add_argument("id", type=int)
     p.add_argument("--out", type=Path, required=True)
-    p.add_argument("--format", choices=("json", "csv", "npz"), default=None, dest="fmt",
+    p.add_argument("--format", choices=WRITE_FORMATS, default=None, dest="fmt",
                    help="default: from the file extension")
 
     p = sub.add_parser("delete", help="delete demonstrations")
@@ -292,8 +285,9 @@ def _check_record_args(args: argparse.Namespace) -> None:
         raise DemoError(f"--domain is {args.domain}, expected a ROS_DOMAIN_ID >= 0")
     if args.domain is not None and args.wire == "bridge":
         raise DemoError("--domain: for --wire rmw_zenoh; zenoh-bridge-ros2dds keys carry no domain")
-    if args.joints is not None and (len(args.joints) != 6 or len(set(args.joints)) != 6):
-        raise DemoError(f"--joints has {len(args.joints)} name(s){' with repeats' if len(args.joints) == 6 else ''}"
+    if args.joints is not None and (len(args.joints) != N_JOINTS or len(set(args.joints)) != N_JOINTS):
+        raise DemoError(f"--joints has {len(args.joints)} name(s)"
+                        f"{' with repeats' if len(args.joints) == N_JOINTS else ''}"
                         ", expected the six distinct names of shoulder_pan, shoulder_lift, elbow, wrist_1, wrist_2 "
                         "and wrist_3, in that order")
     args.ros2_domain = _ros2_domain(args) if (args.wire or "rmw_zenoh") == "rmw_zenoh" else 0
@@ -373,71 +367,109 @@ def _record_stream(session, key: str, max_seconds: float,
     return raw, notes
 
 
-def run_command(args: argparse.Namespace) -> int:
-    cmd = args.demos_command
-    # Files are read and checked before any network traffic.
-    raws: list[RawDemo] = []
-    if cmd == "import":
-        raws = _read_import(args)
-    if cmd == "record":
-        _check_record_args(args)
+# ------------------------------------------------------------------ commands
+# One function per `skillbus demos` action. Each reads and checks what it can before it
+# opens the session (_recorder): a bad file or option is reported before any network
+# traffic.
+@contextmanager
+def _recorder(args: argparse.Namespace) -> Iterator[RecorderClient]:
+    """A client of the recorder on a session opened from ``args``; the session is closed on the way out."""
     session = open_session(transport_from_args(args))
     try:
-        client = RecorderClient(session)
-        if cmd == "import":
-            _print_reply(client.upload(args.skill, raws, allow_duplicate=args.allow_duplicate),
-                         f"demonstration(s) of skill {args.skill}")
-        elif cmd == "simulate":
-            task = load_task(args.task)
-            s = task.skill
-            n = args.n if args.n is not None else s.n_demos
-            seed = args.seed if args.seed is not None else s.demo_seed
-            skill = args.skill or s.name
-            demos = simulate_demos(s.start, s.goal, s.duration, n, np.random.default_rng(seed), variation=s.demo_variation)
-            raws = [RawDemo(t=d.t, q=d.q, units="rad", source=f"simulated-{seed}-{i:03d}", fmt="simulated",
-                            meta={"seed": seed, "index": i, "task": str(args.task)}) for i, d in enumerate(demos)]
-            _print_reply(client.upload(skill, raws), f"simulated demonstration(s) of skill {skill}")
-        elif cmd == "record":
-            if args.ros2_topic is not None:
-                raw, notes = _record_ros2(session, args)
-            else:
-                raw, notes = _record_stream(session, args.key, args.max_seconds, args.idle_stop)
-            for note in notes:
-                print(f"warning: {note}")
-            check_demo(raw)
-            _print_reply(client.upload(args.skill, [raw]), f"recorded demonstration of skill {args.skill}")
-        elif cmd == "list":
-            reply = client.list(args.skill)
-            if args.skill:  # the header is about the skill asked for, not every skill stored
-                n = reply.skills.get(args.skill, 0)
-                others = len(reply.skills) - (args.skill in reply.skills)
-                print(f"skill {args.skill}: {n} demonstration(s)" + (f" ({others} other skill(s) stored)" if others else ""))
-            else:
-                print(f"{len(reply.skills)} skill(s): " + ", ".join(f"{k} ({v})" for k, v in reply.skills.items()))
-            for d in reply.demos:
-                meta = json.loads(d.meta_json)
-                print(f"  {d.id:5d}  {d.skill:16s} {d.fmt:10s} {meta['n_samples']:7d} samples {meta['duration']:7.3f} s"
-                      f"  {d.source}  {d.created[:19]}" + (f"  ({len(d.warnings)} warning(s))" if d.warnings else ""))
-        elif cmd == "show":
-            (item,) = client.get(ids=[args.id])
-            raw = raw_from_item(item)
-            q = to_radians(raw)
-            print(f"demo {item.id} of skill {item.skill}: {raw.fmt} from {raw.source}, stored {item.created}")
-            print(f"  {raw.t.shape[0]} samples over {raw.t[-1] - raw.t[0]:.3f} s, units {raw.units}")
-            print(f"  start (rad) {np.array2string(q[0], precision=3)}")
-            print(f"  goal  (rad) {np.array2string(q[-1], precision=3)}")
-            for w in item.warnings:
-                print(f"  warning: {w}")
-        elif cmd == "export":
-            (item,) = client.get(ids=[args.id])
-            fmt = args.fmt or args.out.suffix.lstrip(".")
-            if fmt not in ("json", "csv", "npz"):
-                raise DemoError(f"cannot tell the export format from '{args.out}'; use --format json, csv or npz")
-            write_demo_file(raw_from_item(item), args.out, fmt)
-            print(f"wrote demo {item.id} to {args.out}")
-        elif cmd == "delete":
-            reply = client.delete(args.ids)
-            print(f"deleted {len(reply.ids)} demonstration(s): {', '.join(map(str, reply.ids))}")
+        yield RecorderClient(session)
     finally:
         session.close()
+
+
+def _import(args: argparse.Namespace) -> None:
+    raws = _read_import(args)
+    with _recorder(args) as client:
+        _print_reply(client.upload(args.skill, raws, allow_duplicate=args.allow_duplicate),
+                     f"demonstration(s) of skill {args.skill}")
+
+
+def _simulate(args: argparse.Namespace) -> None:
+    with _recorder(args) as client:
+        task = load_task(args.task)
+        s = task.skill
+        n = args.n if args.n is not None else s.n_demos
+        seed = args.seed if args.seed is not None else s.demo_seed
+        skill = args.skill or s.name
+        demos = simulate_demos(s.start, s.goal, s.duration, n, np.random.default_rng(seed), variation=s.demo_variation)
+        raws = [raw_from_demo(d, source=f"simulated-{seed}-{i:03d}", fmt="simulated",
+                              meta={"seed": seed, "index": i, "task": str(args.task)}) for i, d in enumerate(demos)]
+        _print_reply(client.upload(skill, raws), f"simulated demonstration(s) of skill {skill}")
+
+
+def _record(args: argparse.Namespace) -> None:
+    _check_record_args(args)
+    with _recorder(args) as client:
+        if args.ros2_topic is not None:
+            raw, notes = _record_ros2(client.session, args)
+        else:
+            raw, notes = _record_stream(client.session, args.key, args.max_seconds, args.idle_stop)
+        for note in notes:
+            print(f"warning: {note}")
+        check_demo(raw)
+        _print_reply(client.upload(args.skill, [raw]), f"recorded demonstration of skill {args.skill}")
+
+
+def _list(args: argparse.Namespace) -> None:
+    with _recorder(args) as client:
+        reply = client.list(args.skill)
+        if args.skill:  # the header is about the skill asked for, not every skill stored
+            n = reply.skills.get(args.skill, 0)
+            others = len(reply.skills) - (args.skill in reply.skills)
+            print(f"skill {args.skill}: {n} demonstration(s)"
+                  + (f" ({others} other skill(s) stored)" if others else ""))
+        else:
+            print(f"{len(reply.skills)} skill(s): " + ", ".join(f"{k} ({v})" for k, v in reply.skills.items()))
+        for d in reply.demos:  # listed without samples: n_samples and duration say how long each is
+            print(f"  {d.id:5d}  {d.skill:16s} {d.fmt:10s} {d.n_samples:7d} samples {d.duration:7.3f} s"
+                  f"  {d.source}  {d.created[:19]}" + (f"  ({len(d.warnings)} warning(s))" if d.warnings else ""))
+
+
+def _show(args: argparse.Namespace) -> None:
+    with _recorder(args) as client:
+        (item,) = client.get(ids=[args.id])
+        raw = raw_from_item(item)
+        q = to_radians(raw)
+        print(f"demo {item.id} of skill {item.skill}: {raw.fmt} from {raw.source}, stored {item.created}")
+        print(f"  {raw.t.shape[0]} samples over {raw.t[-1] - raw.t[0]:.3f} s, units {raw.units}")
+        print(f"  start (rad) {np.array2string(q[0], precision=3)}")
+        print(f"  goal  (rad) {np.array2string(q[-1], precision=3)}")
+        for w in item.warnings:
+            print(f"  warning: {w}")
+
+
+def _export(args: argparse.Namespace) -> None:
+    with _recorder(args) as client:
+        (item,) = client.get(ids=[args.id])
+        fmt = args.fmt or args.out.suffix.lstrip(".")
+        if fmt not in WRITE_FORMATS:
+            raise DemoError(f"cannot tell the export format from '{args.out}'; use --format json, csv or npz")
+        write_demo_file(raw_from_item(item), args.out, fmt)
+        print(f"wrote demo {item.id} to {args.out}")
+
+
+def _delete(args: argparse.Namespace) -> None:
+    with _recorder(args) as client:
+        reply = client.delete(args.ids)
+        print(f"deleted {len(reply.ids)} demonstration(s): {', '.join(map(str, reply.ids))}")
+
+
+#: `skillbus demos ACTION` -> the function that carries it out.
+COMMANDS: dict[str, Callable[[argparse.Namespace], None]] = {
+    "import": _import,
+    "simulate": _simulate,
+    "record": _record,
+    "list": _list,
+    "show": _show,
+    "export": _export,
+    "delete": _delete,
+}
+
+
+def run_command(args: argparse.Namespace) -> int:
+    COMMANDS[args.demos_command](args)
     return 0

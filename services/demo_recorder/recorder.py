@@ -12,7 +12,6 @@ SQLite is used from the service's main thread only; Zenoh's threads only enqueue
 from __future__ import annotations
 
 import argparse
-import json
 import logging
 import queue
 import signal
@@ -20,12 +19,10 @@ import threading
 from dataclasses import dataclass
 from pathlib import Path
 
-import numpy as np
-
-from skillbus.demo_io import DemoError, RawDemo, check_demo, compare_to_skill, lines_from_runs, to_radians
-from skillbus.demo_store import DemoStore, StoredDemo, StoreError
-from skillbus.demos import Demonstration
-from skillbus.messages import DemoItem, DemoQuery, DemoReply, DemoUpload, MessageError, decode, encode
+from skillbus.demo_convert import demo_from_raw, item_from_stored, raw_from_item
+from skillbus.demo_io import DemoError, check_demo, compare_to_skill
+from skillbus.demo_store import DemoStore, StoreError
+from skillbus.messages import DemoQuery, DemoReply, DemoUpload, MessageError, decode, encode
 from skillbus.transport import (
     TransportConfig,
     add_transport_args,
@@ -35,7 +32,7 @@ from skillbus.transport import (
     transport_from_args,
 )
 
-__all__ = ["RecorderConfig", "add_arguments", "config_from_args", "run", "item_from_stored", "raw_from_item"]
+__all__ = ["RecorderConfig", "add_arguments", "config_from_args", "run"]
 
 log = logging.getLogger("skillbus.recorder")
 DEFAULT_DB = Path("data/demos.sqlite")
@@ -62,27 +59,6 @@ def config_from_args(args: argparse.Namespace) -> RecorderConfig:
     return RecorderConfig(transport=transport_from_args(args), db=args.db, insert_delay=args.test_insert_delay)
 
 
-def raw_from_item(item: DemoItem) -> RawDemo:
-    try:
-        meta = json.loads(item.meta_json)
-    except ValueError as exc:
-        raise DemoError(f"demo '{item.source}': meta_json is not JSON ({exc})") from None
-    if not isinstance(meta, dict):
-        raise DemoError(f"demo '{item.source}': meta_json must be a JSON object")
-    if "line_runs" in meta:  # the file lines of the samples, for warnings that name them
-        lines = lines_from_runs(meta.pop("line_runs"), int(np.asarray(item.t).shape[0]))
-        if lines is not None:
-            meta["lines"] = lines
-    return RawDemo(t=item.t, q=item.q, units=item.units, source=item.source, fmt=item.fmt, meta=meta)
-
-
-def item_from_stored(d: StoredDemo, with_samples: bool = True) -> DemoItem:
-    raw = d.raw
-    return DemoItem(source=raw.source, fmt=raw.fmt, units=raw.units, t=raw.t, q=raw.q,
-                    meta_json=json.dumps(raw.meta, default=str), id=d.id, skill=d.skill,
-                    created=d.created, warnings=d.warnings)
-
-
 class _Recorder:
     def __init__(self, store: DemoStore) -> None:
         self.store = store
@@ -93,8 +69,7 @@ class _Recorder:
         raws, warnings = [], []
         # The skill's stored demos in radians, for the start/goal comparison only: they
         # were checked when they were stored and are not judged again.
-        others = [Demonstration(t=d.raw.t - d.raw.t[0], q=to_radians(d.raw))
-                  for d in self.store.list(msg.skill, with_samples=True)]
+        others = [demo_from_raw(d.raw) for d in self.store.list(msg.skill, with_samples=True)]
         for item in msg.demos:
             raw = raw_from_item(item)
             checked = check_demo(raw)  # DemoError: the whole upload is refused

@@ -46,7 +46,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from .demos import Demonstration
+from .demos import RAW_FORMATS, UNITS, Demonstration
 from .errors import SkillbusError
 from .files import atomic_write
 from .ur5_model import JOINT_NAMES, N_JOINTS, joint_limits
@@ -58,6 +58,8 @@ __all__ = [
     "DemoLimits",
     "FORMATS",
     "WRITE_FORMATS",
+    "RAW_FORMATS",
+    "UNITS",
     "read_demo_file",
     "line_runs",
     "lines_from_runs",
@@ -71,9 +73,7 @@ __all__ = [
 FORMATS = ("auto", "ur_rtde", "csv", "json", "npz")
 #: Values of write_demo_file's ``fmt``.
 WRITE_FORMATS = ("json", "csv", "npz")
-#: Values of RawDemo.fmt.
-RAW_FORMATS = ("ur_rtde", "csv", "json", "npz", "stream", "simulated", "rosbag", "ros2")
-UNITS = ("rad", "deg")
+# RAW_FORMATS (the values of RawDemo.fmt) and UNITS are skillbus.demos', re-exported here.
 
 UR_TIME = "timestamp"
 UR_JOINTS = tuple(f"actual_q_{i}" for i in range(N_JOINTS))
@@ -114,7 +114,8 @@ class RawDemo:
     source : str
         File name (basename) or stream key.
     fmt : str
-        "ur_rtde", "csv", "json", "npz", "stream" or "simulated".
+        One of :data:`RAW_FORMATS`: "ur_rtde", "csv", "json", "npz", "stream",
+        "simulated", "rosbag" or "ros2".
     meta : dict
         Text readers set "columns" (time column, then the six joint columns used),
         "delimiter" ("," or " " for white space), "lines" (1-based file line of each
@@ -137,7 +138,8 @@ class RawDemo:
         if q.size == 0 and t.shape == (0,):
             q = q.reshape(0, N_JOINTS)
         if t.ndim != 1 or q.shape != (t.shape[0], N_JOINTS):
-            raise _error(self.source, f"has t of shape {t.shape} and q of shape {q.shape}, expected (n,) and (n, 6)")
+            raise _error(self.source,
+                         f"has t of shape {t.shape} and q of shape {q.shape}, expected (n,) and (n, {N_JOINTS})")
         if self.units not in UNITS:
             raise _error(self.source, f"has units {self.units!r}, expected 'rad' or 'deg'")
         if self.fmt not in RAW_FORMATS:
@@ -512,14 +514,16 @@ def _read_json(text: str, source: str, units: str | None) -> RawDemo:
         if not _json_number(x):
             raise _error(source, f"field 't[{i}]' is {x!r}, expected a number")
     if not isinstance(q, list):
-        raise _error(source, f"field 'q' is a {type(q).__name__}, expected a list of rows of 6 joint positions")
+        raise _error(source, f"field 'q' is a {type(q).__name__}, expected a list of rows of {N_JOINTS} joint "
+                             "positions")
     if len(q) != len(t):
         raise _error(source, f"field 'q' has {len(q)} rows but field 't' has {len(t)} times, expected one row per time")
     for i, row in enumerate(q):
         if not isinstance(row, list):
-            raise _error(source, f"field 'q[{i}]' is {row!r}, expected a list of 6 joint positions")
+            raise _error(source, f"field 'q[{i}]' is {row!r}, expected a list of {N_JOINTS} joint positions")
         if len(row) != N_JOINTS:
-            raise _error(source, f"field 'q[{i}]' has {len(row)} values, expected 6 (one per joint in joint_names)")
+            raise _error(source, f"field 'q[{i}]' has {len(row)} values, expected {N_JOINTS} (one per joint in "
+                                 "joint_names)")
         for j, x in enumerate(row):
             if not _json_number(x):
                 raise _error(source, f"field 'q[{i}][{j}]' is {x!r}, expected a number")
@@ -560,7 +564,7 @@ def _check_npz_headers(data: bytes, source: str, expected: str) -> None:
                 if dtype.hasobject:
                     continue  # refused when loaded: allow_pickle=False
                 declared = math.prod(shape) * dtype.itemsize
-                if declared > info.file_size or math.prod(shape) > 6 * DemoLimits().max_samples:
+                if declared > info.file_size or math.prod(shape) > N_JOINTS * DemoLimits().max_samples:
                     raise _error(source, f"array '{info.filename}' declares shape {shape} ({declared} bytes) but the "
                                          f"archive holds {info.file_size} bytes for it; {expected}")
     except DemoError:
@@ -570,7 +574,7 @@ def _check_npz_headers(data: bytes, source: str, expected: str) -> None:
 
 
 def _read_npz(data: bytes, source: str, units: str | None) -> RawDemo:
-    expected = "expected an .npz archive with arrays t (n,) and q (n, 6) and optionally units"
+    expected = f"expected an .npz archive with arrays t (n,) and q (n, {N_JOINTS}) and optionally units"
     if data.startswith(b"\x93NUMPY"):
         raise _error(source, f"is a single .npy array, not an .npz archive; {expected}")
     if not data.startswith(b"PK"):
@@ -603,7 +607,8 @@ def _read_npz(data: bytes, source: str, units: str | None) -> RawDemo:
     if t.ndim != 1:
         raise _error(source, f"array 't' has shape {t.shape}, expected (n,)")
     if q.shape != (t.shape[0], N_JOINTS):
-        raise _error(source, f"array 'q' has shape {q.shape}, expected ({t.shape[0]}, 6) (one row per time in t)")
+        raise _error(source,
+                     f"array 'q' has shape {q.shape}, expected ({t.shape[0]}, {N_JOINTS}) (one row per time in t)")
     declared = None
     if "units" in arrays:
         u = arrays["units"]

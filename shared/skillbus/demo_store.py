@@ -27,6 +27,7 @@ import numpy as np
 
 from .demo_io import RawDemo
 from .errors import SkillbusError
+from .ur5_model import N_JOINTS
 
 __all__ = ["SCHEMA_VERSION", "DemoStore", "StoredDemo", "StoreError"]
 
@@ -67,11 +68,32 @@ class DuplicateDemoError(StoreError):
 
 @dataclass(frozen=True)
 class StoredDemo:
+    """One row of the store.
+
+    Attributes
+    ----------
+    id : int
+    skill : str
+    created : str
+        UTC ISO time it was stored.
+    warnings : tuple of str
+        What validation reported when it was stored.
+    raw : RawDemo
+        Exactly as recorded; ``raw.meta`` is the meta stored with it, nothing added.
+        Listed without samples, ``raw.t`` has shape (0,) and ``raw.q`` (0, 6).
+    n_samples : int
+        Samples as recorded (also when listed without samples).
+    duration : float
+        Seconds from the first to the last sample as recorded (t[-1] - t[0]).
+    """
+
     id: int
     skill: str
     created: str
     warnings: tuple[str, ...]
     raw: RawDemo
+    n_samples: int
+    duration: float
 
 
 def _digest(t: np.ndarray, q: np.ndarray) -> str:
@@ -239,12 +261,12 @@ class DemoStore:
             demo_id, skill, created, warnings, source, fmt, units, meta, n, duration = row[:10]
             if with_samples:
                 t = np.frombuffer(row[10], dtype="<f8").copy()
-                q = np.frombuffer(row[11], dtype="<f8").reshape(n, 6).copy()
+                q = np.frombuffer(row[11], dtype="<f8").reshape(n, N_JOINTS).copy()
             else:
-                t, q = np.zeros(0), np.zeros((0, 6))
-            meta = {**json.loads(meta), "n_samples": n, "duration": duration}
-            raw = RawDemo(t=t, q=q, units=units, source=source, fmt=fmt, meta=meta)
-            out.append(StoredDemo(demo_id, skill, created, tuple(json.loads(warnings)), raw))
+                t, q = np.zeros(0), np.zeros((0, N_JOINTS))
+            raw = RawDemo(t=t, q=q, units=units, source=source, fmt=fmt, meta=json.loads(meta))
+            out.append(StoredDemo(id=demo_id, skill=skill, created=created, warnings=tuple(json.loads(warnings)),
+                                  raw=raw, n_samples=int(n), duration=float(duration)))
         return out
 
     def list(self, skill: str = "", with_samples: bool = False) -> list[StoredDemo]:

@@ -1,4 +1,9 @@
-"""Demonstrations: the data type, and a seeded generator of kinesthetic-like demos.
+"""Demonstrations: the data type, the names every shape of demo data shares, and a
+seeded generator of kinesthetic-like demos.
+
+:data:`UNITS` and :data:`RAW_FORMATS` are defined here, once, for every module that
+names them (skillbus.demo_io's RawDemo, skillbus.messages' DemoItem, the CLIs): this
+module imports numpy and nothing heavier, so the wire messages can import it.
 
 A person guiding the UR5 by hand from one pose to another produces trajectories with
 the same start, goal and duration and the same general trend, but each with its own
@@ -22,13 +27,19 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from .ur5_model import N_JOINTS
+
 if TYPE_CHECKING:  # the simulator (PyBullet) is imported only to simulate
     from .ur5 import UR5Sim
 
-__all__ = ["Demonstration", "simulate_demos", "DEMO_RATE"]
+__all__ = ["Demonstration", "simulate_demos", "DEMO_RATE", "UNITS", "RAW_FORMATS"]
 
 #: Sampling rate of a UR controller's joint-state recording (CB3 RTDE), Hz.
 DEMO_RATE = 125.0
+#: Units of recorded joint positions (RawDemo.units, DemoItem.units).
+UNITS = ("rad", "deg")
+#: Where a recorded demonstration came from (RawDemo.fmt, DemoItem.fmt, Demonstration.meta["fmt"]).
+RAW_FORMATS = ("ur_rtde", "csv", "json", "npz", "stream", "simulated", "rosbag", "ros2")
 
 
 @dataclass(frozen=True)
@@ -55,8 +66,8 @@ class Demonstration:
     def __post_init__(self) -> None:
         t = np.array(self.t, dtype=float)
         q = np.array(self.q, dtype=float)
-        if t.ndim != 1 or q.shape != (t.shape[0], 6):
-            raise ValueError(f"demonstration has t {t.shape} and q {q.shape}, expected (n,) and (n, 6)")
+        if t.ndim != 1 or q.shape != (t.shape[0], N_JOINTS):
+            raise ValueError(f"demonstration has t {t.shape} and q {q.shape}, expected (n,) and (n, {N_JOINTS})")
         object.__setattr__(self, "t", t)
         object.__setattr__(self, "q", q)
 
@@ -87,7 +98,7 @@ def demo_plan(
     c = rng.uniform(-0.2, 0.2)
     u = s + c * np.sin(2 * np.pi * s) / (2 * np.pi)
     k = np.arange(1, 4)
-    a = rng.standard_normal((6, 3)) * (variation / k)[None, :]
+    a = rng.standard_normal((N_JOINTS, 3)) * (variation / k)[None, :]
     detour = np.sin(np.pi * s)[:, None] * (np.sin(np.pi * np.outer(s, k)) @ a.T)
     q = start + _min_jerk(u)[:, None] * (goal - start) + detour
     qd = np.gradient(q, 1.0 / DEMO_RATE, axis=0)

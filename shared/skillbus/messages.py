@@ -11,6 +11,7 @@ docs/protocol.md documents every field.
 
 from __future__ import annotations
 
+import json
 import math
 import re
 from dataclasses import dataclass, field, fields
@@ -19,8 +20,11 @@ from typing import Any, ClassVar, Protocol
 import msgpack
 import numpy as np
 
+from .demos import RAW_FORMATS as _DEMO_FORMATS
+from .demos import UNITS as _UNITS
 from .errors import SkillbusError
 from .profiles import PROFILES, STOP_REASONS, ProtectiveStop
+from .ur5_model import N_JOINTS
 
 __all__ = [
     "SCHEMA_VERSION",
@@ -49,7 +53,7 @@ class Limits:
     """What a service accepts; larger messages are refused before they are decoded."""
 
     max_message_bytes: int = 16 * 1024 * 1024
-    max_weights: int = 6 * 1000  # 1000 bases per joint
+    max_weights: int = N_JOINTS * 1000  # 1000 bases per joint
     max_steps: int = 125 * 600 + 1  # 10 minutes at 125 Hz, both ends included
     max_task_bytes: int = 64 * 1024
     max_string: int = 512
@@ -228,7 +232,7 @@ class Result:
     error: str = ""
     per_step: np.ndarray = field(default_factory=lambda: np.zeros(0))
     parts: dict = field(default_factory=dict)
-    via_point_error: np.ndarray = field(default_factory=lambda: np.zeros((0, 6)))
+    via_point_error: np.ndarray = field(default_factory=lambda: np.zeros((0, N_JOINTS)))
     tracking_error: float = 0.0
     rollout_seconds: float = 0.0
     execution: dict | None = None
@@ -275,7 +279,7 @@ class Result:
             if not isinstance(execution, dict) or set(execution) != set(EXECUTION_FIELDS):
                 raise MessageError(f"field 'execution' must be null or a map of {', '.join(EXECUTION_FIELDS)}")
             execution = {
-                k: unpack_array(execution[k], f"execution.{k}", 1 if k == "t" else 2, LIMITS.max_steps * 6)
+                k: unpack_array(execution[k], f"execution.{k}", 1 if k == "t" else 2, LIMITS.max_steps * N_JOINTS)
                 for k in EXECUTION_FIELDS
             }
         return cls(
@@ -288,7 +292,7 @@ class Result:
             error=_str(d, "error"),
             per_step=unpack_array(_get(d, "per_step"), "per_step", 1, LIMITS.max_steps),
             parts=clean_parts,
-            via_point_error=unpack_array(_get(d, "via_point_error"), "via_point_error", 2, 6 * 1000),
+            via_point_error=unpack_array(_get(d, "via_point_error"), "via_point_error", 2, N_JOINTS * 1000),
             tracking_error=_float(d, "tracking_error"),
             rollout_seconds=_float(d, "rollout_seconds"),
             execution=execution,
@@ -429,8 +433,23 @@ def _ids(value: Any, name: str) -> tuple[str, ...]:
 
 
 # ------------------------------------------------------------ demonstrations
-_UNITS = ("rad", "deg")
-_DEMO_FORMATS = ("ur_rtde", "csv", "json", "npz", "stream", "simulated", "rosbag", "ros2")
+# _UNITS and _DEMO_FORMATS (imported above) are skillbus.demos' UNITS and RAW_FORMATS.
+
+
+def _span(t: Any) -> float:
+    """t[-1] - t[0] of a demo's time stamps (0.0 without samples), in Python floats: no
+    numpy warning for the NaN, inf or overflow a recording may hold."""
+    t = np.asarray(t)
+    return float(t[-1]) - float(t[0]) if t.shape[0] else 0.0
+
+
+def _legacy_meta(meta_json: str) -> dict:
+    """meta_json as a dict, {} if it is not the text of a JSON object."""
+    try:
+        meta = json.loads(meta_json)
+    except (ValueError, RecursionError):
+        return {}
+    return meta if isinstance(meta, dict) else {}
 
 
 @dataclass(frozen=True)
@@ -439,6 +458,9 @@ class DemoItem:
 
     ``id`` and ``skill`` are filled by the recorder when it sends stored demos (0, "" on
     upload); ``created`` is a UTC ISO time, ``warnings`` what validation reported.
+    ``n_samples`` and ``duration`` (t[-1] - t[0], s) describe the samples as recorded,
+    also when the item carries none (a listing): left at None, they are taken from ``t``.
+    skillbus.demo_convert builds items from the other shapes of demo data.
     """
 
     source: str
@@ -451,12 +473,21 @@ class DemoItem:
     skill: str = ""
     created: str = ""
     warnings: tuple[str, ...] = ()
+    n_samples: int | None = None
+    duration: float | None = None
+
+    def __post_init__(self) -> None:
+        if self.n_samples is None:
+            object.__setattr__(self, "n_samples", int(np.asarray(self.t).shape[0]))
+        if self.duration is None:
+            object.__setattr__(self, "duration", _span(self.t))
 
     def to_wire(self) -> dict:
         return {
             "source": self.source, "fmt": self.fmt, "units": self.units,
             "t": pack_array(self.t), "q": pack_array(self.q), "meta_json": self.meta_json,
             "id": self.id, "skill": self.skill, "created": self.created, "warnings": list(self.warnings),
+            "n_samples": self.n_samples, "duration": self.duration,
         }
 
     @classmethod
@@ -470,18 +501,41 @@ class DemoItem:
         if fmt not in _DEMO_FORMATS:
             raise MessageError(f"field 'fmt' is {fmt!r}, expected one of {', '.join(_DEMO_FORMATS)}")
         t = unpack_array(_get(d, "t"), "t", 1, LIMITS.max_demo_samples, finite=False)
-        q = unpack_array(_get(d, "q"), "q", 2, 6 * LIMITS.max_demo_samples, finite=False)
-        if q.shape != (t.shape[0], 6):
-            raise MessageError(f"field 'q' has shape {q.shape}, expected ({t.shape[0]}, 6) to match t")
+        q = unpack_array(_get(d, "q"), "q", 2, N_JOINTS * LIMITS.max_demo_samples, finite=False)
+        if q.shape != (t.shape[0], N_JOINTS):
+            raise MessageError(f"field 'q' has shape {q.shape}, expected ({t.shape[0]}, {N_JOINTS}) to match t")
         warnings = _get(d, "warnings")
         if not isinstance(warnings, list) or len(warnings) > 100 or not all(isinstance(w, str) for w in warnings):
             raise MessageError("field 'warnings' must be a list of at most 100 strings")
+        meta_json = _str(d, "meta_json", max_len=LIMITS.max_task_bytes)
+        n_samples, duration = _extent(d, t, meta_json)
         return cls(
-            source=_str(d, "source"), fmt=fmt, units=units, t=t, q=q,
-            meta_json=_str(d, "meta_json", max_len=LIMITS.max_task_bytes),
+            source=_str(d, "source"), fmt=fmt, units=units, t=t, q=q, meta_json=meta_json,
             id=_int(d, "id"), skill=_str(d, "skill"), created=_str(d, "created"),
             warnings=tuple(w[: LIMITS.max_string] for w in warnings),
+            n_samples=n_samples, duration=duration,
         )
+
+
+def _extent(d: dict, t: np.ndarray, meta_json: str) -> tuple[int, float]:
+    """A demo item's n_samples and duration: its fields if present (both optional);
+    else, with samples, from ``t``; else (a listing from a recorder older than these
+    fields, which put them in meta_json) from meta_json, and 0 / 0.0 if not there."""
+    n = int(t.shape[0])
+    legacy = _legacy_meta(meta_json) if n == 0 and not ("n_samples" in d and "duration" in d) else {}
+    if "n_samples" in d:
+        n_samples = _int(d, "n_samples", 0, LIMITS.max_demo_samples)
+        if n and n_samples != n:
+            raise MessageError(f"field 'n_samples' is {n_samples}, expected {n}, the length of t")
+    else:
+        old_n = legacy.get("n_samples")  # JSON numbers: exactly int or float, never bool
+        n_samples = old_n if type(old_n) is int and 0 <= old_n <= LIMITS.max_demo_samples else n
+    if "duration" in d:
+        duration = _float(d, "duration", finite=False)
+    else:
+        old_d = legacy.get("duration")
+        duration = float(old_d) if type(old_d) is float or (type(old_d) is int and abs(old_d) < 2**53) else _span(t)
+    return n_samples, duration
 
 
 def _items(d: dict, name: str = "demos") -> tuple[DemoItem, ...]:
@@ -597,8 +651,8 @@ class JointState:
     @classmethod
     def from_wire(cls, d: dict) -> "JointState":
         q = _get(d, "q")
-        if not isinstance(q, list) or len(q) != 6:
-            raise MessageError(f"field 'q' must be a list of 6 joint positions, got {q!r}"[:200])
+        if not isinstance(q, list) or len(q) != N_JOINTS:
+            raise MessageError(f"field 'q' must be a list of {N_JOINTS} joint positions, got {q!r}"[:200])
         return cls(_float(d, "t"), tuple(_float({"q": x}, "q") for x in q))
 
 
