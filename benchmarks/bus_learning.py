@@ -19,13 +19,14 @@ import argparse
 import multiprocessing as mp
 import os
 import statistics
-import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
-from _harness import free_port, stop_processes
+
+from skillbus.harness import Services
 
 ROOT = Path(__file__).resolve().parents[1]
 TASK = ROOT / "tasks" / "paper_5_1.toml"
@@ -104,50 +105,49 @@ def main(argv: list[str] | None = None) -> int:
 
     task = load_task(TASK)
     demos = task_demos(task)
-    skillbus = str(ROOT / ".venv" / "bin" / "skillbus")
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    procs = [subprocess.Popen([skillbus, "router", "--listen", endpoint], start_new_session=True,
-                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)]
-    time.sleep(1.5)
-    procs.append(subprocess.Popen([skillbus, "worker", "-n", "2", "--connect", endpoint], start_new_session=True,
-                                  stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
-    pool = PoolEvaluator(2)
-    ray_pool = RayEvaluator(2)
-    session = open_session(TransportConfig(connect=(endpoint,)))
-    times: dict[str, list[float]] = {"in-process": [], "Pool(2)": [], "Ray ActorPool(2)": [], "bus, 2 workers": []}
-    weights: dict[str, np.ndarray] = {}
-    try:
-        time.sleep(3.0)  # the workers load their simulators
-        warm = np.zeros((2, 186)) + np.repeat(np.array(task.skill.start), 31)
-        pool.evaluate(task, warm)  # warm the pools
-        ray_pool.evaluate(task, warm)
-        for rep in range(args.repeats):
-            for name in times:
-                if name == "bus, 2 workers":
-                    status = Status.initial(f"bench{rep}", task.name, "bayes-pi2", max_updates=args.updates,
-                                            state="running")
-                    trust = {k: v for k, v in (("verify_rate", args.verify_rate), ("verify_first", args.verify_first))
-                             if v is not None}
-                    evaluator = BusEvaluator(session, f"bench{rep}", task, BusConfig(**trust), status)
-                elif name == "Pool(2)":
-                    evaluator = pool
-                elif name == "Ray ActorPool(2)":
-                    evaluator = ray_pool
-                else:
-                    evaluator = InProcessEvaluator()
-                started = time.perf_counter()
-                result = learn(task, "bayes-pi2", 0, evaluator=evaluator, demos=demos, max_updates=args.updates)
-                times[name].append(time.perf_counter() - started)
-                weights[name] = result.weights
-                if isinstance(evaluator, BusEvaluator):
-                    counts = evaluator.counts
-                    evaluator.close()
-                print(f"repeat {rep} {name:15s} {times[name][-1]:6.2f} s", flush=True)
+    logs = tempfile.TemporaryDirectory(prefix="bus_learning-")
+    services = Services(Path(logs.name))
+    try:  # every process started here is stopped, whatever fails
+        endpoint = services.router()
+        services.worker("workers", n=2)  # returns once both worker processes serve
+        pool = PoolEvaluator(2)
+        ray_pool = RayEvaluator(2)
+        session = open_session(TransportConfig(connect=(endpoint,)))
+        times: dict[str, list[float]] = {"in-process": [], "Pool(2)": [], "Ray ActorPool(2)": [], "bus, 2 workers": []}
+        weights: dict[str, np.ndarray] = {}
+        try:
+            warm = np.zeros((2, 186)) + np.repeat(np.array(task.skill.start), 31)
+            pool.evaluate(task, warm)  # warm the pools
+            ray_pool.evaluate(task, warm)
+            for rep in range(args.repeats):
+                for name in times:
+                    if name == "bus, 2 workers":
+                        status = Status.initial(f"bench{rep}", task.name, "bayes-pi2", max_updates=args.updates,
+                                                state="running")
+                        trust = {k: v for k, v in (("verify_rate", args.verify_rate),
+                                                   ("verify_first", args.verify_first)) if v is not None}
+                        evaluator = BusEvaluator(session, f"bench{rep}", task, BusConfig(**trust), status)
+                    elif name == "Pool(2)":
+                        evaluator = pool
+                    elif name == "Ray ActorPool(2)":
+                        evaluator = ray_pool
+                    else:
+                        evaluator = InProcessEvaluator()
+                    started = time.perf_counter()
+                    result = learn(task, "bayes-pi2", 0, evaluator=evaluator, demos=demos, max_updates=args.updates)
+                    times[name].append(time.perf_counter() - started)
+                    weights[name] = result.weights
+                    if isinstance(evaluator, BusEvaluator):
+                        counts = evaluator.counts
+                        evaluator.close()
+                    print(f"repeat {rep} {name:15s} {times[name][-1]:6.2f} s", flush=True)
+        finally:
+            pool.close()
+            ray_pool.close()
+            session.close()
     finally:
-        pool.close()
-        ray_pool.close()
-        session.close()
-        stop_processes(procs)
+        services.cleanup(timeout=30.0)
+        logs.cleanup()
     base = statistics.median(times["in-process"])
     same = all(np.array_equal(weights[n], weights["in-process"]) for n in weights)
     print(f"\n{task.name}, bayes-pi2, seed 0, {args.updates} updates ({args.updates * 10} roll-outs), "

@@ -3,9 +3,10 @@
 What does the rollout service over Zenoh cost, and does it scale from 1 to 2 workers?
 
 Starts, as separate processes each in its own process group (killed at the end, also on
-error), a Zenoh router ``python -m skillbus.cli router --listen tcp/127.0.0.1:<free port>``
-and rollout workers ``python -m skillbus.cli worker -n 1 --connect <that endpoint>``
-(one process each), and measures in this one run:
+error; skillbus.harness, which waits for each one's --ready-file), a Zenoh router
+``python -m skillbus.cli router --listen tcp/127.0.0.1:<free port>`` and rollout workers
+``python -m skillbus.cli worker -n 1 --connect <that endpoint>`` (one process each), and
+measures in this one run:
 
 1. Throughput on the 3 s task (default tasks/paper_5_1.toml, 376 control steps). The same
    batches of weights (ProMP mean of the task's simulated demonstrations + seeded
@@ -97,7 +98,6 @@ import multiprocessing as mp
 import platform
 import re
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -108,6 +108,7 @@ from pathlib import Path
 import msgpack
 import numpy as np
 
+from skillbus.harness import Services
 from skillbus.learning import InProcessEvaluator, imitate, task_demos
 from skillbus.messages import Status
 from skillbus.rollout import rollout
@@ -172,77 +173,16 @@ def steal_seconds() -> float:
 
 
 # -------------------------------------------------------------------- services
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-class Services:
-    """`skillbus router` and `skillbus worker` processes, each in its own process group."""
-
-    def __init__(self, logdir: Path, worker_args: tuple[str, ...] = ()) -> None:
-        self.logdir = logdir
-        self.worker_args = worker_args
-        self.procs: dict[str, tuple[subprocess.Popen, Path]] = {}
-        self.endpoint = ""
-
-    def start(self, name: str, *args: str, ready: bytes, timeout: float = 60.0) -> subprocess.Popen:
-        log = self.logdir / f"{name}.log"
-        cmd = [sys.executable, "-m", "skillbus.cli", "--log-level", "info", *args]
-        proc = subprocess.Popen(cmd, stdout=open(log, "wb"), stderr=subprocess.STDOUT, cwd=ROOT,
-                                start_new_session=True)
-        self.procs[name] = (proc, log)
-        deadline = time.monotonic() + timeout
-        while ready not in log.read_bytes():
-            if proc.poll() is not None:
-                raise RuntimeError(f"{name} exited with {proc.returncode}:\n{log.read_text()[-2000:]}")
-            if time.monotonic() > deadline:
-                raise RuntimeError(f"{name} not ready after {timeout} s:\n{log.read_text()[-2000:]}")
-            time.sleep(0.05)
-        return proc
-
-    def router(self) -> str:
-        self.endpoint = f"tcp/127.0.0.1:{free_port()}"
-        self.start("router", "router", "--listen", self.endpoint, ready=b"listening")
-        return self.endpoint
-
-    def worker(self, name: str) -> subprocess.Popen:
-        return self.start(name, "worker", "-n", "1", *self.worker_args, "--connect", self.endpoint,
-                          ready=b"serving")
-
-    def pid(self, name: str) -> int:
-        return self.procs[name][0].pid
-
-    def stop(self, name: str, timeout: float = 10.0) -> None:
-        proc, _ = self.procs[name]
-        if proc.poll() is None:
-            try:
-                os.killpg(proc.pid, signal.SIGTERM)
-            except ProcessLookupError:
-                pass
-        try:
-            proc.wait(timeout)
-        except subprocess.TimeoutExpired:
-            pass
-        try:  # whatever is left of the group
-            os.killpg(proc.pid, signal.SIGKILL)
-        except ProcessLookupError:
-            pass
-        proc.wait()
-
-    def cleanup(self) -> None:
-        for name in reversed(list(self.procs)):  # workers before the router
-            self.stop(name)
-
-    def served(self) -> dict[str, int]:
-        """Roll-outs each worker logged when it stopped (warm-ups included)."""
-        out = {}
-        for name, (_, log) in self.procs.items():
-            m = re.findall(rb"stopped after (\d+) roll-outs", log.read_bytes())
-            if m:
-                out[name] = int(m[-1])
-        return out
+# The router and the workers: skillbus.harness (separate `skillbus` processes, each in its
+# own process group, logs in LOGS, ready files). What follows reads the counts they log.
+def rollouts_logged(services: Services) -> dict[str, int]:
+    """Roll-outs each worker logged when it stopped (warm-ups included)."""
+    out = {}
+    for name, (_, log) in services.by_name.items():
+        m = re.findall(rb"stopped after (\d+) roll-outs", log.read_bytes())
+        if m:
+            out[name] = int(m[-1])
+    return out
 
 
 # ------------------------------------------------------------------------ pool
@@ -313,7 +253,7 @@ def spread(x) -> dict:
             "min": float(x.min()), "max": float(x.max()), "n": int(x.size), "values": x.tolist()}
 
 
-def main() -> int:
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[1])
     ap.add_argument("--task", type=Path, default=ROOT / "tasks" / "paper_5_1.toml")
     ap.add_argument("--batches", type=int, default=24)
@@ -325,153 +265,185 @@ def main() -> int:
     ap.add_argument("--light-batch", type=int, default=50)
     ap.add_argument("--worker-slots", type=int, default=None)
     ap.add_argument("--out", type=Path, default=RESULTS)
-    args = ap.parse_args()
+    args = ap.parse_args(argv)
     if args.batches % args.rounds:
         ap.error(f"--batches {args.batches} is not a multiple of --rounds {args.rounds}")
     if args.light_rollouts % args.light_batch:
         ap.error(f"--light-rollouts {args.light_rollouts} is not a multiple of --light-batch {args.light_batch}")
+    return args
 
-    # A SIGTERM (or SIGHUP) ends the run through the finally clauses: no service left behind.
-    def _terminate(signum, _frame):
-        raise SystemExit(128 + signum)
 
-    signal.signal(signal.SIGTERM, _terminate)
-    signal.signal(signal.SIGHUP, _terminate)
+FIELDS = ("wall", "learner_cpu", "router_cpu", "service_cpu", "others_cpu", "steal")
 
-    info = machine_info()
-    task = load_task(args.task)
-    mean = mean_weights(task)
-    K, B, R = args.batch_size, args.batches, args.rounds
-    batches = mean + args.sigma * np.random.default_rng(args.seed).standard_normal((B, K, mean.size))
-    warm = mean + args.sigma * np.random.default_rng(args.seed + 1000).standard_normal((K, mean.size))
-    per_round = B // R
-    print(f"task {task.name}: {task.n_steps} control steps; {B} batches x {K} roll-outs, {R} rounds; "
-          f"load average {info['load_average_at_start']}", flush=True)
 
-    LOGS.mkdir(parents=True, exist_ok=True)
-    services = Services(LOGS, () if args.worker_slots is None else ("--slots", str(args.worker_slots)))
-    worker_slots = args.worker_slots if args.worker_slots is not None else WorkerConfig.slots
-    session = ev = ev_light = None
-    pools: dict = {}
-    ctx = mp.get_context("spawn")
-    inproc = InProcessEvaluator()
-    fields_ = ("wall", "learner_cpu", "router_cpu", "service_cpu", "others_cpu", "steal")
-    rec = {p: {f: [0.0] * B for f in fields_} for p in PATHS}  # per path, per batch
-    costs: dict[str, list] = {p: [None] * B for p in PATHS}
-    extra: dict[str, list] = {p: [None] * B for p in ("inproc", "bus1", "bus2")}  # via-point and tracking errors
-    warmups = {p: 0 for p in PATHS}
-    counters_timed = {k: 0 for k in COUNTERS}
-    try:
-        services.router()
-        services.worker("worker1")
-        session = open_session(TransportConfig(connect=(services.endpoint,)))
-        run_id = f"bench-bus-{os.getpid()}"
-        ev = BusEvaluator(session, run_id, task, BusConfig(), status_template(run_id, task))
+class Bench:
+    """One run: the weights, the services, the evaluators and pools, and what the timed
+    batches recorded. The phases, in order: ``set_up``, ``measure_idle``, ``run_rounds``
+    (part 1: per round and segment, a warm-up then the timed batches), ``run_light``
+    (part 2), ``close`` (always); then the module's ``check_identical``, ``summarize``,
+    ``report`` and ``write_results`` read what it recorded."""
+
+    def __init__(self, args: argparse.Namespace) -> None:
+        self.args = args
+        self.info = machine_info()
+        self.task = task = load_task(args.task)
+        self.mean = mean = mean_weights(task)
+        self.K, self.B, self.R = K, B, R = args.batch_size, args.batches, args.rounds
+        self.batches = mean + args.sigma * np.random.default_rng(args.seed).standard_normal((B, K, mean.size))
+        self.warm = mean + args.sigma * np.random.default_rng(args.seed + 1000).standard_normal((K, mean.size))
+        self.per_round = B // R
+        print(f"task {task.name}: {task.n_steps} control steps; {B} batches x {K} roll-outs, {R} rounds; "
+              f"load average {self.info['load_average_at_start']}", flush=True)
+
+        LOGS.mkdir(parents=True, exist_ok=True)
+        self.services = Services(LOGS, cwd=ROOT)
+        self.worker_args = () if args.worker_slots is None else ("--slots", str(args.worker_slots))
+        self.worker_slots = args.worker_slots if args.worker_slots is not None else WorkerConfig.slots
+        self.session = None
+        self.ev: BusEvaluator | None = None
+        self.ev_light: BusEvaluator | None = None
+        self.pools: dict = {}
+        self.inproc = InProcessEvaluator()
+        self.rec = {p: {f: [0.0] * B for f in FIELDS} for p in PATHS}  # per path, per batch
+        self.costs: dict[str, list] = {p: [None] * B for p in PATHS}
+        self.extra: dict[str, list] = {p: [None] * B for p in ("inproc", "bus1", "bus2")}  # via-point, tracking errors
+        self.warmups = {p: 0 for p in PATHS}
+        self.counters_timed = {k: 0 for k in COUNTERS}
+        self.second: str | None = None  # name of the running second worker
+        self.run_id = f"bench-bus-{os.getpid()}"
+        self.idle_cpu_fraction = 0.0
+        self.served: dict[str, int] = {}
+        self.light_raw: dict = {}
+
+    # ---------------------------------------------------------------- set-up
+    def start_worker(self, name: str) -> None:
+        self.services.worker(name, extra=self.worker_args, timeout=60.0)
+
+    def set_up(self) -> None:
+        """The router, worker 1, this process's session and bus evaluator, the pools."""
+        self.services.router(timeout=60.0)
+        self.start_worker("worker1")
+        self.session = open_session(TransportConfig(connect=(self.services.endpoint,)))
+        self.ev = BusEvaluator(self.session, self.run_id, self.task, BusConfig(),
+                               status_template(self.run_id, self.task))
+        ctx = mp.get_context("spawn")
         for n in (1, 2):
-            pools[n] = ctx.Pool(n, initializer=_pool_init, initargs=(task.source, mean))
+            self.pools[n] = ctx.Pool(n, initializer=_pool_init, initargs=(self.task.source, self.mean))
 
-        # Idle learner: what this process burns with the bus evaluator open and nothing to do.
+    def measure_idle(self) -> None:
+        """Idle learner: what this process burns with the bus evaluator open and nothing to do."""
         c0, t0 = time.process_time(), time.perf_counter()
-        time.sleep(2.0)
-        idle_cpu_fraction = (time.process_time() - c0) / (time.perf_counter() - t0)
+        time.sleep(2.0)  # the measurement: two seconds of nothing to do
+        self.idle_cpu_fraction = (time.process_time() - c0) / (time.perf_counter() - t0)
 
-        second: list = [None]  # name of the running second worker
+    def set_workers(self, n: int) -> None:
+        if n == 2 and self.second is None:
+            self.second = f"worker2_{sum(k.startswith('worker2') for k in self.services.by_name) + 1}"
+            self.start_worker(self.second)
+        elif n == 1 and self.second is not None:
+            self.services.stop(self.second)
+            self.second = None
 
-        def set_workers(n: int) -> None:
-            if n == 2 and second[0] is None:
-                second[0] = f"worker2_{sum(k.startswith('worker2') for k in services.procs) + 1}"
-                services.worker(second[0])
-            elif n == 1 and second[0] is not None:
-                services.stop(second[0])
-                second[0] = None
+    # --------------------------------------------------------------- warm-up
+    def bus_warm(self, n_workers: int) -> int:
+        """Warm-up batches until every live worker has returned a result and one batch ran clean.
 
-        def bus_warm(n_workers: int) -> int:
-            """Warm-up batches until every live worker has returned a result and one batch ran clean.
+        Clean = nothing re-dispatched: after a worker is stopped the evaluator may keep
+        it as alive with free slots (a late credit re-adds it, see the report), and the
+        roll-outs sent to it wait for the deadline; that must happen here, untimed.
+        """
+        assert self.ev is not None
+        counter = ResultCounter(self.session, self.run_id)
+        try:
+            for i in range(1, 11):
+                before = self.ev.redispatched
+                self.ev.evaluate(self.task, self.warm)
+                if len(counter.workers) >= n_workers and self.ev.redispatched == before:
+                    return i
+            raise RuntimeError(f"{len(counter.workers)} of {n_workers} workers answered in 10 warm-ups, "
+                               f"re-dispatches in every one")
+        finally:
+            counter.close()
 
-            Clean = nothing re-dispatched: after a worker is stopped the evaluator may keep
-            it as alive with free slots (a late credit re-adds it, see the report), and the
-            roll-outs sent to it wait for the deadline; that must happen here, untimed.
-            """
-            counter = ResultCounter(session, run_id)
-            try:
-                for i in range(1, 11):
-                    before = ev.redispatched
-                    ev.evaluate(task, warm)
-                    if len(counter.workers) >= n_workers and ev.redispatched == before:
-                        return i
-                raise RuntimeError(f"{len(counter.workers)} of {n_workers} workers answered in 10 warm-ups, "
-                                   f"re-dispatches in every one")
-            finally:
-                counter.close()
+    def warm_up(self, path: str) -> None:
+        if path.startswith("bus"):
+            self.warmups[path] += self.bus_warm(int(path[-1]))
+        else:
+            self.run(path, self.warm)
+            self.warmups[path] += 1
 
-        def run(path: str, b: np.ndarray):
-            if path == "inproc":
-                return inproc.evaluate(task, b)
-            if path.startswith("bus"):
-                return ev.evaluate(task, b)
-            return pools[int(path[-1])].map(_pool_rollout, list(b), chunksize=1)
+    # ------------------------------------------------------------ timed runs
+    def run(self, path: str, b: np.ndarray):
+        if path == "inproc":
+            return self.inproc.evaluate(self.task, b)
+        if path.startswith("bus"):
+            assert self.ev is not None
+            return self.ev.evaluate(self.task, b)
+        return self.pools[int(path[-1])].map(_pool_rollout, list(b), chunksize=1)
 
-        def warm_up(path: str) -> None:
-            if path.startswith("bus"):
-                warmups[path] += bus_warm(int(path[-1]))
-            else:
-                run(path, warm)
-                warmups[path] += 1
+    def own_pids(self) -> list[int]:
+        pids = [os.getpid()] + [pr.pid for pr, _ in self.services.procs if pr.poll() is None]
+        return pids + [w.pid for pl in self.pools.values() for w in pl._pool]  # noqa: SLF001 (pool processes)
 
-        def own_pids() -> list[int]:
-            pids = [os.getpid()] + [pr.pid for pr, _ in services.procs.values() if pr.poll() is None]
-            return pids + [w.pid for pl in pools.values() for w in pl._pool]  # noqa: SLF001 (pool processes)
+    def service_pids(self, path: str) -> list[int]:
+        if path == "bus1":
+            return [self.services.pid("worker1")]
+        if path == "bus2":
+            assert self.second is not None
+            return [self.services.pid("worker1"), self.services.pid(self.second)]
+        if path.startswith("pool"):
+            return [w.pid for w in self.pools[int(path[-1])]._pool]  # noqa: SLF001
+        return []
 
-        def service_pids(path: str) -> list[int]:
-            if path == "bus1":
-                return [services.pid("worker1")]
-            if path == "bus2":
-                return [services.pid("worker1"), services.pid(second[0])]
-            if path.startswith("pool"):
-                return [w.pid for w in pools[int(path[-1])]._pool]  # noqa: SLF001
-            return []
+    def timed(self, path: str, i: int) -> None:
+        ev = self.ev
+        own, sp, rpid = self.own_pids(), self.service_pids(path), self.services.pid("router")
+        before = {k: getattr(ev, k) for k in COUNTERS}
+        o0, x0, r0 = sum(map(cpu_seconds, own)), sum(map(cpu_seconds, sp)), cpu_seconds(rpid)
+        s0, st0 = system_busy_seconds(), steal_seconds()
+        c0, t0 = time.process_time(), time.perf_counter()
+        out = self.run(path, self.batches[i])
+        wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+        s1, st1 = system_busy_seconds(), steal_seconds()
+        o1, x1, r1 = sum(map(cpu_seconds, own)), sum(map(cpu_seconds, sp)), cpu_seconds(rpid)
+        d = self.rec[path]
+        d["wall"][i], d["learner_cpu"][i], d["router_cpu"][i], d["service_cpu"][i] = wall, cpu, r1 - r0, x1 - x0
+        d["others_cpu"][i], d["steal"][i] = (s1 - s0) - (o1 - o0), st1 - st0
+        if path.startswith("pool"):
+            self.costs[path][i] = list(out)
+        else:
+            self.costs[path][i] = [r.cost.per_step for r in out]
+            self.extra[path][i] = [(r.cost.via_point_error, r.tracking_error) for r in out]
+        if path.startswith("bus"):
+            for k in COUNTERS:
+                self.counters_timed[k] += getattr(ev, k) - before[k]
 
-        def timed(path: str, i: int) -> None:
-            own, sp, rpid = own_pids(), service_pids(path), services.pid("router")
-            before = {k: getattr(ev, k) for k in COUNTERS}
-            o0, x0, r0 = sum(map(cpu_seconds, own)), sum(map(cpu_seconds, sp)), cpu_seconds(rpid)
-            s0, st0 = system_busy_seconds(), steal_seconds()
-            c0, t0 = time.process_time(), time.perf_counter()
-            out = run(path, batches[i])
-            wall, cpu = time.perf_counter() - t0, time.process_time() - c0
-            s1, st1 = system_busy_seconds(), steal_seconds()
-            o1, x1, r1 = sum(map(cpu_seconds, own)), sum(map(cpu_seconds, sp)), cpu_seconds(rpid)
-            d = rec[path]
-            d["wall"][i], d["learner_cpu"][i], d["router_cpu"][i], d["service_cpu"][i] = wall, cpu, r1 - r0, x1 - x0
-            d["others_cpu"][i], d["steal"][i] = (s1 - s0) - (o1 - o0), st1 - st0
-            if path.startswith("pool"):
-                costs[path][i] = list(out)
-            else:
-                costs[path][i] = [r.cost.per_step for r in out]
-                extra[path][i] = [(r.cost.via_point_error, r.tracking_error) for r in out]
-            if path.startswith("bus"):
-                for k in COUNTERS:
-                    counters_timed[k] += getattr(ev, k) - before[k]
-
+    def run_rounds(self) -> None:
+        """Part 1: per round, the 1-worker and the 2-worker segment (order alternating), each
+        a warm-up of its paths, then its batches through its paths (order rotated)."""
+        R, per_round, rec = self.R, self.per_round, self.rec
         for r in range(R):
             idx = list(range(r * per_round, (r + 1) * per_round))
             for seg in ((1, 2) if r % 2 == 0 else (2, 1)):
-                set_workers(seg)
+                self.set_workers(seg)
                 seg_paths = SEGMENTS[seg]
                 for p in seg_paths:
-                    warm_up(p)
+                    self.warm_up(p)
                 for i in idx:
                     k = i % len(seg_paths)
                     for p in seg_paths[k:] + seg_paths[:k]:
-                        timed(p, i)
+                        self.timed(p, i)
                 print(f"round {r + 1}/{R}, {seg} worker(s): "
                       + ", ".join(f"{p} {sum(rec[p]['wall'][i] for i in idx):.3f} s" for p in seg_paths), flush=True)
-        ev.close()
-        ev = None
+        assert self.ev is not None
+        self.ev.close()
+        self.ev = None
 
-        # --------------------------------------------------------- part 2: light task
-        set_workers(1)
-        light = parse_task(light_task_source(task.source), origin="light task")
+    def run_light(self) -> None:
+        """Part 2: the light task, in process and on the bus with 1 worker, interleaved."""
+        args, services, inproc = self.args, self.services, self.inproc
+        self.set_workers(1)
+        light = parse_task(light_task_source(self.task.source), origin="light task")
         assert light.via_points[0].time <= light.skill.duration
         light_mean = mean_weights(light)
         LK = args.light_batch
@@ -479,13 +451,14 @@ def main() -> int:
         light_batches = light_mean + args.sigma * np.random.default_rng(args.seed + 1).standard_normal(
             (NL, LK, light_mean.size))
         light_run = f"bench-light-{os.getpid()}"
-        ev_light = BusEvaluator(session, light_run, light, BusConfig(), status_template(light_run, light))
+        self.ev_light = ev_light = BusEvaluator(self.session, light_run, light, BusConfig(),
+                                                status_template(light_run, light))
         for _ in range(2):  # task fetch by the worker, caches
             inproc.evaluate(light, light_batches[0])
             ev_light.evaluate(light, light_batches[0])
         t_in, t_bus, light_costs_in, light_costs_bus = [], [], [], []
         cpu_light_bus = 0.0
-        own = own_pids()
+        own = self.own_pids()
         r0, w0 = cpu_seconds(services.pid("router")), cpu_seconds(services.pid("worker1"))
         o0, s0, tl0 = sum(map(cpu_seconds, own)), system_busy_seconds(), time.perf_counter()
         for i, b in enumerate(light_batches):
@@ -507,23 +480,36 @@ def main() -> int:
             time.perf_counter() - tl0)
         light_counters = {k: getattr(ev_light, k) for k in COUNTERS}
         ev_light.close()
-        ev_light = None
-    finally:
-        for obj in (ev, ev_light):
-            if obj is not None:
-                try:
-                    obj.close()
-                except Exception as exc:  # cleanup must go on
-                    print(f"closing an evaluator failed: {exc}", file=sys.stderr)
-        for pool in pools.values():
-            pool.terminate()
-            pool.join()
-        if session is not None:
-            session.close()
-        services.cleanup()
-    served = services.served()
+        self.ev_light = None
+        self.light_raw = dict(light=light, LK=LK, NL=NL, t_in=t_in, t_bus=t_bus, costs_in=light_costs_in,
+                              costs_bus=light_costs_bus, cpu_bus=cpu_light_bus, cpu_router=cpu_light_router,
+                              cpu_worker=cpu_light_worker, others_cores=light_others_cores,
+                              counters=light_counters)
 
-    # ------------------------------------------------------------- correctness
+    def close(self) -> None:
+        """Whatever happened: the evaluators, the pools, the session, every service process."""
+        try:
+            for obj in (self.ev, self.ev_light):
+                if obj is not None:
+                    try:
+                        obj.close()
+                    except Exception as exc:  # cleanup must go on
+                        print(f"closing an evaluator failed: {exc}", file=sys.stderr)
+            for pool in self.pools.values():
+                pool.terminate()
+                pool.join()
+            if self.session is not None:
+                self.session.close()
+        finally:
+            self.services.cleanup()
+        self.served = rollouts_logged(self.services)
+
+
+# ------------------------------------------------------------- correctness
+def check_identical(bench: Bench) -> dict[str, bool]:
+    """Every path's per-step costs (the bus's also via-point and tracking errors) equal the
+    in-process ones bit for bit; asserted."""
+    costs, extra = bench.costs, bench.extra
     flat = {p: np.array([c for batch in costs[p] for c in batch]) for p in PATHS}
     ref = flat["inproc"]
     identical = {p: bool(flat[p].shape == ref.shape and flat[p].tobytes() == ref.tobytes())
@@ -533,16 +519,21 @@ def main() -> int:
         got = [e for batch in extra[p] for e in batch]
         identical[p] = identical[p] and len(got) == len(ref_extra) and all(
             a[0].tobytes() == b[0].tobytes() and a[1] == b[1] for a, b in zip(ref_extra, got))
-    li, lb = np.array(light_costs_in), np.array(light_costs_bus)
+    li, lb = np.array(bench.light_raw["costs_in"]), np.array(bench.light_raw["costs_bus"])
     identical["light_bus1"] = bool(li.shape == lb.shape and li.tobytes() == lb.tobytes())
     print(f"per-step costs bit-identical to in-process: {identical}")
     assert all(identical.values()), f"results differ between paths: {identical}"
+    return identical
 
-    # ------------------------------------------------------------------ numbers
+
+# ------------------------------------------------------------------ numbers
+def summarize(bench: Bench) -> dict:
+    """Throughput, ratios, verdicts, CPU per roll-out, the light part and the capacity."""
+    B, K, R, per_round, rec = bench.B, bench.K, bench.R, bench.per_round, bench.rec
     n_total = B * K
     paths = {}
     for p in PATHS:
-        d = {f: float(sum(rec[p][f])) for f in fields_}
+        d = {f: float(sum(rec[p][f])) for f in FIELDS}
         wall = d["wall"]
         paths[p] = {
             "rollouts": n_total,
@@ -556,7 +547,7 @@ def main() -> int:
             "service_cpu_ms_per_rollout": 1e3 * d["service_cpu"] / n_total,
             "other_processes_cores_busy": d["others_cpu"] / wall,
             "steal_cores": d["steal"] / wall,
-            "warmup_batches": warmups[p],
+            "warmup_batches": bench.warmups[p],
             "batch_wall_s": rec[p]["wall"],
         }
     tput = {p: paths[p]["rollouts_per_s"] for p in PATHS}
@@ -589,13 +580,15 @@ def main() -> int:
               "pool1 (pool process)": paths["pool1"]["service_cpu_ms_per_rollout"],
               "pool2 (pool processes)": paths["pool2"]["service_cpu_ms_per_rollout"]}
 
-    t_in_a, t_bus_a = np.array(t_in) / LK, np.array(t_bus) / LK
+    lr = bench.light_raw
+    light, LK, NL = lr["light"], lr["LK"], lr["NL"]
+    t_in_a, t_bus_a = np.array(lr["t_in"]) / LK, np.array(lr["t_bus"]) / LK
     overhead_s = float(np.median(t_bus_a - t_in_a))
     t3 = 1.0 / tput["inproc"]
     n_light = NL * LK
-    learner_cpu_per = cpu_light_bus / n_light
-    router_cpu_per = cpu_light_router / n_light
-    worker_cpu_per = cpu_light_worker / n_light
+    learner_cpu_per = lr["cpu_bus"] / n_light
+    router_cpu_per = lr["cpu_router"] / n_light
+    worker_cpu_per = lr["cpu_worker"] / n_light
     light_res = {
         "task_n_steps": light.n_steps,
         "duration_s": light.skill.duration,
@@ -609,14 +602,14 @@ def main() -> int:
         "learner_cpu_us_per_rollout_bus": 1e6 * learner_cpu_per,
         "router_cpu_us_per_rollout": 1e6 * router_cpu_per,
         "worker_cpu_us_per_rollout": 1e6 * worker_cpu_per,
-        "evaluator_counters": light_counters,
-        "other_processes_cores_busy": light_others_cores,
-        "batch_wall_s_inproc": t_in,
-        "batch_wall_s_bus1": t_bus,
+        "evaluator_counters": lr["counters"],
+        "other_processes_cores_busy": lr["others_cores"],
+        "batch_wall_s_inproc": lr["t_in"],
+        "batch_wall_s_bus1": lr["t_bus"],
     }
     # The learner's CPU per 3 s roll-out on the bus, less what it burns idle over that time
     # (polling threads, Zenoh): its marginal cost per roll-out when it waits ~T_3s between events.
-    marginal_3s = {p: paths[p]["learner_cpu_s"] / n_total - idle_cpu_fraction * paths[p]["wall_s"] / n_total
+    marginal_3s = {p: paths[p]["learner_cpu_s"] / n_total - bench.idle_cpu_fraction * paths[p]["wall_s"] / n_total
                    for p in ("bus1", "bus2")}
     capacity = {
         "t_3s_rollout_ms": 1e3 * t3,
@@ -633,8 +626,18 @@ def main() -> int:
                    "round trip, during which the learner waits); c = learner CPU per light roll-out is closer "
                    "to the real limit.",
     }
+    return {"n_total": n_total, "paths": paths, "ratios": ratios, "verdict": verdict, "cpu_ms": cpu_ms,
+            "t3": t3, "n_light": n_light, "light": light_res, "marginal_3s": marginal_3s, "capacity": capacity}
 
-    # ------------------------------------------------------------------- report
+
+# ------------------------------------------------------------------- report
+def report(bench: Bench, numbers: dict) -> None:
+    """The markdown tables and lines on stdout."""
+    info, task, worker_slots = bench.info, bench.task, bench.worker_slots
+    B, K, R = bench.B, bench.K, bench.R
+    n_total, paths, ratios = numbers["n_total"], numbers["paths"], numbers["ratios"]
+    light, light_res, capacity = bench.light_raw["light"], numbers["light"], numbers["capacity"]
+    n_light, LK, t3, marginal_3s = numbers["n_light"], bench.light_raw["LK"], numbers["t3"], numbers["marginal_3s"]
     print()
     print(f"## Rollout service over Zenoh ({info['date_utc']}, commit {info['commit']}"
           f"{' + uncommitted changes' if info['dirty'] else ''})")
@@ -669,11 +672,11 @@ def main() -> int:
               f"| {tgt} |")
     print()
     print("steal (cores) per path: " + ", ".join(f"{p} {paths[p]['steal_cores']:.3f}" for p in PATHS))
-    print(f"idle learner (bus evaluator open, nothing to do): {100 * idle_cpu_fraction:.2f} % of a core")
-    print(f"evaluator counters during the timed batches: {counters_timed}; warm-up batches: {warmups}")
-    if any(counters_timed.values()):
+    print(f"idle learner (bus evaluator open, nothing to do): {100 * bench.idle_cpu_fraction:.2f} % of a core")
+    print(f"evaluator counters during the timed batches: {bench.counters_timed}; warm-up batches: {bench.warmups}")
+    if any(bench.counters_timed.values()):
         print("WARNING: re-dispatched, duplicate or rejected results in timed batches: the bus timings include them")
-    print(f"roll-outs per worker process (warm-ups and light part included): {served}")
+    print(f"roll-outs per worker process (warm-ups and light part included): {bench.served}")
     print()
     print(f"light task ({light.n_steps} control steps, {n_light} roll-outs each, batches of {LK}, interleaved):")
     print()
@@ -687,7 +690,7 @@ def main() -> int:
     print(f"| learner CPU per bus roll-out | {light_res['learner_cpu_us_per_rollout_bus']:.0f} |")
     print(f"| router CPU per bus roll-out | {light_res['router_cpu_us_per_rollout']:.0f} |")
     print(f"| worker CPU per bus roll-out | {light_res['worker_cpu_us_per_rollout']:.0f} |")
-    print(f"\nothers' CPU during the light part: {light_others_cores:.2f} cores busy")
+    print(f"\nothers' CPU during the light part: {light_res['other_processes_cores_busy']:.2f} cores busy")
     print()
     print(f"workers one learner can keep busy on the 3 s task (T_3s = {capacity['t_3s_rollout_ms']:.2f} ms): "
           f"T_3s / overhead = {capacity['workers_per_learner_from_overhead']:.0f} "
@@ -698,30 +701,58 @@ def main() -> int:
     print("learner CPU per 3 s roll-out on the bus less its idle burn: "
           + ", ".join(f"{p} {1e3 * v:.2f} ms (T_3s / that = {t3 / v:.0f} workers)" for p, v in marginal_3s.items()))
 
+
+def write_results(bench: Bench, numbers: dict, identical: dict[str, bool]) -> None:
+    args = bench.args
     args.out.parent.mkdir(parents=True, exist_ok=True)
     out = {
         "benchmark": "bus_throughput",
-        "machine": info,
-        "config": {"task": str(args.task), "batches": B, "batch_size": K, "rounds": R, "sigma": args.sigma,
-                   "seed": args.seed, "light_rollouts": n_light, "light_batch": LK, "worker_slots": worker_slots,
+        "machine": bench.info,
+        "config": {"task": str(args.task), "batches": bench.B, "batch_size": bench.K, "rounds": bench.R,
+                   "sigma": args.sigma, "seed": args.seed, "light_rollouts": numbers["n_light"],
+                   "light_batch": bench.light_raw["LK"], "worker_slots": bench.worker_slots,
                    "segments": {str(k): list(v) for k, v in SEGMENTS.items()},
                    "bus_config": BusConfig().__dict__},
-        "throughput": paths,
-        "ratios": ratios,
-        "cpu_ms_per_rollout_where_it_ran": cpu_ms,
+        "throughput": numbers["paths"],
+        "ratios": numbers["ratios"],
+        "cpu_ms_per_rollout_where_it_ran": numbers["cpu_ms"],
         "targets": {"bus1_over_inproc": TARGET_BUS_OVERHEAD, "bus2_over_bus1": TARGET_SCALING},
-        "verdict": verdict,
+        "verdict": numbers["verdict"],
         "identical": identical,
-        "idle_learner_cpu_fraction": idle_cpu_fraction,
-        "evaluator_counters_timed": counters_timed,
-        "worker_rollouts_logged": served,
-        "light": light_res,
-        "capacity": capacity,
+        "idle_learner_cpu_fraction": bench.idle_cpu_fraction,
+        "evaluator_counters_timed": bench.counters_timed,
+        "worker_rollouts_logged": bench.served,
+        "light": numbers["light"],
+        "capacity": numbers["capacity"],
         "load_average_at_end": list(os.getloadavg()),
         "finished_utc": _dt.datetime.now(_dt.timezone.utc).isoformat(),
     }
     args.out.write_text(json.dumps(out, indent=2) + "\n")
     print(f"\nwrote {args.out.relative_to(ROOT) if args.out.is_relative_to(ROOT) else args.out}")
+
+
+def _terminate(signum, _frame):
+    raise SystemExit(128 + signum)
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse_args(argv)
+    # A SIGTERM (or SIGHUP) ends the run through the finally clauses: no service left behind.
+    signal.signal(signal.SIGTERM, _terminate)
+    signal.signal(signal.SIGHUP, _terminate)
+
+    bench = Bench(args)
+    try:
+        bench.set_up()
+        bench.measure_idle()
+        bench.run_rounds()
+        bench.run_light()
+    finally:
+        bench.close()
+    identical = check_identical(bench)
+    numbers = summarize(bench)
+    report(bench, numbers)
+    write_results(bench, numbers, identical)
     return 0
 
 

@@ -25,14 +25,15 @@ import argparse
 import os
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
-from _harness import free_port, stop_processes
+
+from skillbus.harness import Services
 
 ROOT = Path(__file__).resolve().parents[1]
-SKILLBUS = str(ROOT / ".venv" / "bin" / "skillbus")
 
 
 def _cpu_seconds(pid: int) -> float:
@@ -69,25 +70,17 @@ def main(argv: list[str] | None = None) -> int:
         rollout(full, start)
     t_full = (time.perf_counter() - t0) / 10
 
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    procs = [subprocess.Popen([SKILLBUS, "router", "--listen", endpoint], start_new_session=True,
-                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)]
-    time.sleep(1.5)
-    procs.append(subprocess.Popen([SKILLBUS, "--log-level", "warning", "worker", "-n", str(args.workers),
-                                   "--connect", endpoint], start_new_session=True,
-                                  stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
-    session = open_session(TransportConfig(connect=(endpoint,)))
+    logs = tempfile.TemporaryDirectory(prefix="many_workers-")
+    services = Services(Path(logs.name))
+    session = None
     rng = np.random.default_rng(0)
     rows = []
     try:
-        deadline = time.monotonic() + 300
-        while True:  # every worker process up and alive on the bus
-            n = sum(1 for r in session.liveliness().get("skillbus/worker/*", timeout=2.0) if r.ok is not None)
-            if n >= args.workers:
-                break
-            if time.monotonic() > deadline:
-                raise RuntimeError(f"only {n} of {args.workers} workers came up within 300 s")
-            time.sleep(1.0)
+        endpoint = services.router()
+        # Returns once every worker process serves (its ready file lists all of them).
+        services.worker("workers", n=args.workers, log_level="warning", timeout=300.0)
+        router = services.pid("router")
+        session = open_session(TransportConfig(connect=(endpoint,)))
         for label, config in (("trust checks on (defaults)", BusConfig()),
                               ("trust checks off", BusConfig(verify_first=0, verify_rate=0.0))):
             status = Status.initial(f"many{len(rows)}", light.name, "bench", state="running")
@@ -95,21 +88,23 @@ def main(argv: list[str] | None = None) -> int:
             weights = start[None, :] + 0.05 * rng.standard_normal((args.batch, start.size))
             for _ in range(3):  # warm-up: every worker fetches the task and is measured
                 bus.evaluate(light, weights)
-            router_cpu0 = _cpu_seconds(procs[0].pid)
+            router_cpu0 = _cpu_seconds(router)
             cpu0, wall0 = time.process_time(), time.perf_counter()
             for _ in range(args.batches):
                 weights = start[None, :] + 0.05 * rng.standard_normal((args.batch, start.size))
                 bus.evaluate(light, weights)
             wall = time.perf_counter() - wall0
             cpu = time.process_time() - cpu0
-            router_cpu = _cpu_seconds(procs[0].pid) - router_cpu0
+            router_cpu = _cpu_seconds(router) - router_cpu0
             n = args.batches * args.batch
             used = len([w for w, s in bus.dispatcher.workers.items() if s.results > 0])
             rows.append((label, n / wall, 1e6 * cpu / n, 1e6 * router_cpu / n, used, bus.counts["verified"]))
             bus.close()
     finally:
-        session.close()
-        stop_processes(procs)
+        if session is not None:
+            session.close()
+        services.cleanup(timeout=30.0)
+        logs.cleanup()
     print(f"\n{args.workers} workers, light task ({light.n_steps} steps), {args.batches} batches of {args.batch}; "
           f"3 s task in-process: {1e3 * t_full:.1f} ms per roll-out; load average {os.getloadavg()[0]:.2f}")
     print("| learner | roll-outs/s | learner CPU per roll-out (us) | router CPU per roll-out (us) | "

@@ -29,18 +29,17 @@ from __future__ import annotations
 import argparse
 import os
 import statistics
-import subprocess
 import sys
 import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
-from _harness import free_port, stop_processes
+
+from skillbus.harness import Services
 
 ROOT = Path(__file__).resolve().parents[1]
 TASK = ROOT / "tasks" / "paper_5_1.toml"
-SKILLBUS = str(ROOT / ".venv" / "bin" / "skillbus")
 
 DEFAULT_SCENARIOS = [
     "local",
@@ -50,15 +49,6 @@ DEFAULT_SCENARIOS = [
     "remote@0,remote@0",
     "remote@0.3,remote@0.3",
 ]
-
-
-def _wait_log(path: Path, needle: bytes, count: int, timeout: float) -> None:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if path.exists() and path.read_bytes().count(needle) >= count:
-            return
-        time.sleep(0.05)
-    raise RuntimeError(f"timed out waiting for {needle!r} in {path}: {path.read_bytes()[-2000:]!r}")
 
 
 class Counting:
@@ -79,28 +69,17 @@ def run_scenario(spec: str, hosts: dict, task, demos, updates: int, tmp: Path, t
     from skillbus.transport import TransportConfig, open_session
     from skillbus_learner.bus import BusConfig, BusEvaluator
 
-    port = free_port()
     parts = spec.split(",")
     gateways = sorted({hosts[p].gateway for p in parts if p != "local"})
-    listen = [f"tcp/127.0.0.1:{port}", *(f"tcp/{g}:{port}" for g in gateways)]
-    procs = []
+    services = Services(tmp)  # logs and ready files <tag>-router.*, <tag>-worker<i>.*
     try:
-        log = tmp / f"{tag}-router.log"
-        procs.append(subprocess.Popen([SKILLBUS, "router", *sum((["--listen", e] for e in listen), [])],
-                                      stdout=open(log, "wb"), stderr=subprocess.STDOUT, start_new_session=True))
-        _wait_log(log, b"listening", 1, 20)
-        for i, part in enumerate(parts):
-            wlog = tmp / f"{tag}-worker{i}.log"
+        endpoint = services.router(also_on=gateways, name=f"{tag}-router")  # 127.0.0.1 and every gateway
+        local_ids = set()  # a local worker's id, from its ready file; remote ones run in a namespace
+        for i, part in enumerate(parts):  # each returns once that worker serves
+            services.worker(f"{tag}-worker{i}", host=None if part == "local" else hosts[part], timeout=60.0)
             if part == "local":
-                cmd = [SKILLBUS, "worker", "-n", "1", "--connect", f"tcp/127.0.0.1:{port}"]
-            else:
-                host = hosts[part]
-                cmd = host.command([SKILLBUS, "worker", "-n", "1", "--connect", f"tcp/{host.gateway}:{port}"])
-            procs.append(subprocess.Popen(cmd, stdout=open(wlog, "wb"), stderr=subprocess.STDOUT,
-                                          start_new_session=True))
-        for i in range(len(parts)):
-            _wait_log(tmp / f"{tag}-worker{i}.log", b"serving", 1, 60)
-        session = open_session(TransportConfig(connect=(f"tcp/127.0.0.1:{port}",)))
+                local_ids.update(w["id"] for w in services.ready[f"{tag}-worker{i}"]["workers"])
+        session = open_session(TransportConfig(connect=(endpoint,)))
         try:
             time.sleep(1.0 + 2 * max((hosts[p].rtt for p in parts if p != "local"), default=0.0))
             status = Status.initial(tag, task.name, "bayes-pi2", max_updates=updates, state="running")
@@ -112,8 +91,6 @@ def run_scenario(spec: str, hosts: dict, task, demos, updates: int, tmp: Path, t
             result = learn(task, "bayes-pi2", 0, evaluator=counting, demos=demos, max_updates=updates)
             wall = time.perf_counter() - started
             stats = bus.dispatcher.workers
-            # Which worker is which: a local worker's id is its process's, remote ones run in a namespace.
-            local_ids = {w for w in stats if _is_local_worker(w, tmp, tag, parts)}
             remote_results = sum(s.results for w, s in stats.items() if w not in local_ids)
             all_results = sum(s.results for s in stats.values())
             counts = bus.counts
@@ -125,7 +102,7 @@ def run_scenario(spec: str, hosts: dict, task, demos, updates: int, tmp: Path, t
         finally:
             session.close()
     finally:
-        stop_processes(procs)
+        services.cleanup(timeout=30.0)
     return {
         "wall": wall,
         "rollouts": counting.rollouts,
@@ -137,13 +114,6 @@ def run_scenario(spec: str, hosts: dict, task, demos, updates: int, tmp: Path, t
         "weights": result.weights,
         "per_worker": per_worker,
     }
-
-
-def _is_local_worker(worker_id: str, tmp: Path, tag: str, parts: list[str]) -> bool:
-    for i, part in enumerate(parts):
-        if part == "local" and worker_id.encode() in (tmp / f"{tag}-worker{i}.log").read_bytes():
-            return True
-    return False
 
 
 def main(argv: list[str] | None = None) -> int:

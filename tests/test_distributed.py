@@ -17,6 +17,7 @@ import msgpack
 import numpy as np
 import pytest
 
+from skillbus.harness import wait_for_queryable, wait_for_subscriber
 from skillbus.learning import learn, task_demos
 from skillbus.messages import Job, Result, TaskBlob, decode, encode
 from skillbus.rollout import rollout
@@ -163,9 +164,8 @@ def test_router_restart_mid_run(services, task, tmp_path):
     wait_for(lambda: updates_done(out) >= 2, 60, "two updates")
     os.killpg(router.pid, signal.SIGKILL)
     router.wait(10)
-    time.sleep(1.0)
-    _, rlog = services.start("router", "--listen", endpoint, name="router2")  # same endpoint
-    wait_for(lambda: b"listening" in rlog.read_bytes(), 20, "the new router")
+    time.sleep(1.0)  # the fault: the run goes on for a second with no router at all
+    services.router(endpoint=endpoint, name="router2")  # same endpoint
     meta, arrays = finished_run(proc, out, timeout=120)
     assert np.array_equal(arrays["weights"], reference(task, "bayes-pi2", 8, seed=4))
     text = log.read_text()
@@ -249,6 +249,15 @@ def _worker_id(bus: _Bus) -> str:
     return ids[0]
 
 
+def _routed(bus: _Bus, endpoint: str, wid: str, run_id: str, task) -> None:
+    """Wait until the worker's results on ``run_id`` reach ``bus`` and its task queries
+    reach ``bus``'s queryable (both known to the router), and until ``bus`` knows the
+    worker's job subscriber, so that what it puts there is delivered."""
+    wait_for_subscriber(endpoint, keys.result(run_id))
+    wait_for_queryable(endpoint, keys.task(task.digest()))
+    wait_for_subscriber(bus.session, keys.job(wid))
+
+
 def test_worker_rejects_bad_jobs_and_serves_the_next_valid_one(services, task, tmp_path):
     endpoint = services.router()
     _, wlog = services.worker("w")
@@ -257,7 +266,7 @@ def test_worker_rejects_bad_jobs_and_serves_the_next_valid_one(services, task, t
         wid = _worker_id(bus)
         bus.subscribe(keys.result("test-run"))
         bus.serve_task(task)
-        time.sleep(0.3)
+        _routed(bus, endpoint, wid, "test-run", task)
         weights = np.asarray(reference(task, "conditioning", 1))
         good = Job("test-run", 1, 0, 0, task.digest(), weights)
         wire = msgpack.unpackb(encode(good))
@@ -297,7 +306,7 @@ def test_worker_answers_a_repeated_job_from_its_cache_and_a_non_finite_cost_as_a
         wid = _worker_id(bus)
         bus.subscribe(keys.result("test-run"))
         bus.serve_task(task)
-        time.sleep(0.3)
+        _routed(bus, endpoint, wid, "test-run", task)
         weights = np.asarray(reference(task, "conditioning", 1))
         job = Job("test-run", 1, 0, 0, task.digest(), weights)
         put(bus.session, keys.job(wid), encode(job))
@@ -323,7 +332,7 @@ def test_learner_rejects_bad_messages_and_ignores_late_and_duplicate_results(ser
     run_id = out.name
     bus = _Bus(endpoint)
     bus.subscribe(keys.result(run_id))
-    time.sleep(0.3)
+    wait_for_subscriber(endpoint, keys.result(run_id))  # the router forwards the results to us from the first
     proc, log = services.learner(TASK, out, "--updates", "4", "--algorithm", "pi2", "--seed", "5")
     duplicates = intruders = late = 0
     try:
@@ -395,7 +404,7 @@ def test_worker_refuses_a_task_beyond_its_limits(services, task, tmp_path):
         wid = _worker_id(bus)
         bus.subscribe(keys.result("limits"))
         bus.serve_task(long_task)
-        time.sleep(0.3)
+        _routed(bus, endpoint, wid, "limits", long_task)
         put(bus.session, keys.job(wid), encode(Job("limits", 1, 0, 0, long_task.digest(), np.zeros(186))))
         reply = decode(bus.next(timeout=20)[2], Result)
         assert not reply.ok and "more than this worker accepts" in reply.error

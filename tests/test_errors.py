@@ -39,6 +39,7 @@ ERRORS = [
     ("skillbus.demo_store", "StoreError", RuntimeError),
     ("skillbus.demo_store", "DuplicateDemoError", RuntimeError),
     ("skillbus.ur5_model", "ModelError", RuntimeError),
+    ("skillbus.harness", "ServiceError", RuntimeError),
     ("skillbus_learner.bus", "NoWorkersError", RuntimeError),
     ("skillbus_learner.bus", "RolloutFailedError", RuntimeError),
     ("skillbus_recorder.client", "RecorderError", RuntimeError),

@@ -16,6 +16,7 @@ import pytest
 
 from skillbus.demo_io import RawDemo, read_demo_file, write_demo_file
 from skillbus.demo_store import DemoStore
+from skillbus.harness import wait_for_subscriber
 from skillbus.learning import imitate, task_demos
 from skillbus.messages import DemoItem, DemoReply, DemoUpload, JointState, StreamStop, decode, encode
 from skillbus.task import load_task
@@ -183,7 +184,7 @@ def test_live_stream_is_recorded_with_gaps_and_disorder_reported(bus, tmp_path):
     proc, log = services.start("demos", "record", "--skill", "live", "--from", key, "--connect", services.endpoint,
                                name="record")
     wait_for(lambda: b"recording" in log.read_bytes(), 30, "the recorder CLI to listen")
-    time.sleep(0.3)
+    wait_for_subscriber(session, key)  # its subscriber is known through the router: our puts reach it
     t, q = smooth(n=500, rate=250.0, t0=100.0)  # a 2 s demonstration at 250 Hz
     sent = 0
     for i in range(len(t)):
@@ -194,7 +195,7 @@ def test_live_stream_is_recorded_with_gaps_and_disorder_reported(bus, tmp_path):
         if i == 300:  # one sample from the past arrives late
             put(session, key, encode(JointState(float(t[100]), tuple(q[100]))))
         if i % 25 == 0:
-            time.sleep(0.01)
+            time.sleep(0.01)  # paced like a live stream, not one burst
     put(session, key, b"not a joint state")
     put(session, key, encode(StreamStop()))
     proc.wait(timeout=60)

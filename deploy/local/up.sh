@@ -17,8 +17,10 @@
 #                       summary of all of them ends the output
 #
 # The services' logs go into the run folder (router.log, recorder.log, workers.log); the learner's
-# progress shows here. Ctrl-C, the learner finishing, or deploy/local/down.sh (from
-# another shell) stops everything started here: no process is left behind.
+# progress shows here. The router and the recorder are waited for through their ready files
+# (--ready-file, in .skillbus/), which they write once they serve. Ctrl-C, the learner
+# finishing, or deploy/local/down.sh (from another shell) stops everything started here: no
+# process is left behind.
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 root=$(pwd)
@@ -35,6 +37,9 @@ state=$root/.skillbus
 mkdir -p "$run" "$state"
 pids=$state/local.pids
 : > "$pids"
+router_ready=$state/router.ready
+recorder_ready=$state/recorder.ready
+rm -f "$router_ready" "$recorder_ready"
 
 stop() {
   trap - EXIT INT TERM
@@ -43,10 +48,10 @@ stop() {
 trap stop EXIT INT TERM
 
 # Each service in its own process group, so that down.sh stops it with its children.
-setsid "$skillbus" router --listen "$endpoint" > "$run/router.log" 2>&1 &
+setsid "$skillbus" router --listen "$endpoint" --ready-file "$router_ready" > "$run/router.log" 2>&1 &
 echo $! >> "$pids"
 for _ in $(seq 100); do
-  grep -q listening "$run/router.log" 2>/dev/null && break
+  [ -f "$router_ready" ] && break
   if ! kill -0 "$(head -1 "$pids")" 2>/dev/null; then
     echo "up.sh: the router did not start (is $endpoint in use?):" >&2; cat "$run/router.log" >&2; exit 1
   fi
@@ -56,10 +61,11 @@ echo "router on $endpoint (log $run/router.log)"
 
 db=${SKILLBUS_DB:-data/demos.sqlite}
 [ "${SKILLBUS_SIMULATE_DEMOS:-0}" = 1 ] && db=$run/demos.sqlite
-setsid "$skillbus" recorder --db "$db" --connect "$endpoint" > "$run/recorder.log" 2>&1 &
+setsid "$skillbus" recorder --db "$db" --connect "$endpoint" --ready-file "$recorder_ready" \
+  > "$run/recorder.log" 2>&1 &
 echo $! >> "$pids"
 for _ in $(seq 100); do
-  grep -q "recorder serving" "$run/recorder.log" 2>/dev/null && break
+  [ -f "$recorder_ready" ] && break
   sleep 0.1
 done
 echo "recorder on $db (log $run/recorder.log)"

@@ -23,6 +23,7 @@ from skillbus.demo_convert import demo_from_raw, item_from_stored, raw_from_item
 from skillbus.demo_io import DemoError, check_demo, compare_to_skill
 from skillbus.demo_store import DemoStore, StoreError
 from skillbus.messages import DemoQuery, DemoReply, DemoUpload, MessageError, decode, encode
+from skillbus.ready import ReadyFile, add_ready_file_arg
 from skillbus.transport import (
     TransportConfig,
     add_transport_args,
@@ -46,17 +47,20 @@ class RecorderConfig:
     transport: TransportConfig
     db: Path = DEFAULT_DB
     insert_delay: float = 0.0
+    ready_file: Path | None = None  # skillbus.ready: written once it serves
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--db", type=Path, default=DEFAULT_DB, help=f"SQLite file (default {DEFAULT_DB})")
     # For tests only (a kill in the middle of an import), hence not in --help.
     parser.add_argument("--test-insert-delay", type=float, default=0.0, metavar="SECONDS", help=argparse.SUPPRESS)
+    add_ready_file_arg(parser, "the recorder serves (its queryables and ingest subscriber declared)")
     add_transport_args(parser)
 
 
 def config_from_args(args: argparse.Namespace) -> RecorderConfig:
-    return RecorderConfig(transport=transport_from_args(args), db=args.db, insert_delay=args.test_insert_delay)
+    return RecorderConfig(transport=transport_from_args(args), db=args.db, insert_delay=args.test_insert_delay,
+                          ready_file=args.ready_file)
 
 
 class _Recorder:
@@ -118,6 +122,7 @@ def run(cfg: RecorderConfig, stop: threading.Event | None = None) -> int:
     if threading.current_thread() is threading.main_thread():
         for sig in (signal.SIGTERM, signal.SIGINT):
             signal.signal(sig, lambda *_: stop.set())
+    ready = ReadyFile(cfg.ready_file)
     store = DemoStore(cfg.db, insert_delay=cfg.insert_delay)
     session = open_session(cfg.transport)
     recorder = _Recorder(store)
@@ -128,6 +133,7 @@ def run(cfg: RecorderConfig, stop: threading.Event | None = None) -> int:
         ingest = subscribe_to_queue(session, keys.demos_ingest, inbox, "ingest")
         log.info("recorder serving %s (%d demonstrations, schema %d)", cfg.db, store.count(), store.schema_version)
         print(f"skillbus recorder serving {cfg.db}", flush=True)
+        ready.write("recorder", db=str(cfg.db), demonstrations=store.count(), schema=store.schema_version)
         while not stop.is_set():
             busy = False
             for key, q in queryables:
@@ -156,6 +162,7 @@ def run(cfg: RecorderConfig, stop: threading.Event | None = None) -> int:
         for _, q in queryables:
             q.undeclare()
     finally:
+        ready.remove()
         session.close()
         store.close()
         log.info("recorder stopped")

@@ -10,7 +10,10 @@ and of tasks fetched by digest. Killing it at any moment loses no roll-out: the 
 sees its token vanish and sends its job to another worker.
 
 ``-n N`` starts N worker processes with the spawn method (PyBullet does not survive a
-fork); they stop when the parent stops or dies.
+fork); they stop when the parent stops or dies. With ``--ready-file PATH`` each process
+tells the parent when it serves, and the parent writes PATH (skillbus.ready) once all N
+do: PATH means every one of them serves. It is removed while a crashed process's
+replacement starts, and written again, with the new worker id, once it serves.
 """
 
 from __future__ import annotations
@@ -27,6 +30,8 @@ import time
 import uuid
 from collections import OrderedDict
 from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
 
 import msgpack
 import numpy as np
@@ -34,6 +39,7 @@ import numpy as np
 from skillbus.errors import UsageError
 from skillbus.fpenv import describe as describe_float
 from skillbus.messages import LIMITS, Credit, Job, MessageError, Result, TaskBlob, decode, encode
+from skillbus.ready import ReadyFile, add_ready_file_arg
 from skillbus.rollout import rollout, to_message
 from skillbus.task import Task, TaskError, parse_task
 from skillbus.transport import (
@@ -77,6 +83,8 @@ class WorkerConfig:
         Roll-outs a worker process holds at once: 1 does one at a time; 2 keeps the next
         job waiting in its queue while it rolls out the current one, which hides the
         round trip to the learner (docs/benchmarks.md, section 3).
+    ready_file : Path or None
+        Written once every worker process serves (skillbus.ready), removed on exit.
     """
 
     transport: TransportConfig
@@ -86,6 +94,7 @@ class WorkerConfig:
     log_level: str = "INFO"
     rerun_connect: str | None = None
     slots: int = 2
+    ready_file: Path | None = None
 
     def __post_init__(self) -> None:
         if self.processes < 1:
@@ -103,13 +112,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--slots", type=int, default=2, help="roll-outs held at once per process (default 2: the next one waits while one runs)")
     parser.add_argument("--rerun-connect", metavar="URL", default=None,
                         help="log each roll-out's time to the run's recording in this Rerun viewer")
+    add_ready_file_arg(parser, "every worker process serves (its job subscriber and liveliness token declared; "
+                               "with -n N, all N: the file lists their worker ids)")
     add_transport_args(parser)
 
 
 def config_from_args(args: argparse.Namespace) -> WorkerConfig:
     return WorkerConfig(transport=transport_from_args(args), processes=args.processes,
                         credit_interval=args.credit_interval, log_level=args.log_level.upper(),
-                        rerun_connect=args.rerun_connect, slots=args.slots)
+                        rerun_connect=args.rerun_connect, slots=args.slots, ready_file=args.ready_file)
 
 
 def new_worker_id() -> str:
@@ -130,10 +141,12 @@ def _error_target(data: bytes) -> tuple[str, int, int, int] | None:
 
 
 class _Worker:
-    def __init__(self, cfg: WorkerConfig, worker_id: str, stop: threading.Event) -> None:
+    def __init__(self, cfg: WorkerConfig, worker_id: str, stop: threading.Event,
+                 on_ready: Callable[[str], None] | None = None) -> None:
         self.cfg = cfg
         self.worker_id = worker_id
         self.stop = stop
+        self.on_ready = on_ready
         self.tasks: OrderedDict[str, Task] = OrderedDict()
         self.served = 0
         self.errors = 0
@@ -157,6 +170,8 @@ class _Worker:
                 lambda sample: inbox.put_nowait((time.perf_counter(), sample.payload.to_bytes())))
             self.session = session
             log.info("worker %s serving (pid %d)", self.worker_id, os.getpid())
+            if self.on_ready is not None:
+                self.on_ready(self.worker_id)
             fp = describe_float()
             if not fp["pinned"]:  # its results may differ from the learner's in the last bits: trust checks fail
                 log.warning("floating point not pinned (%s): results may differ from other machines'", fp["note"])
@@ -282,13 +297,15 @@ class _Worker:
         return task
 
 
-def serve(cfg: WorkerConfig, worker_id: str | None = None, stop: threading.Event | None = None) -> None:
-    """Serve roll-outs in this process until ``stop`` is set (or SIGINT/SIGTERM)."""
+def serve(cfg: WorkerConfig, worker_id: str | None = None, stop: threading.Event | None = None,
+          on_ready: Callable[[str], None] | None = None) -> None:
+    """Serve roll-outs in this process until ``stop`` is set (or SIGINT/SIGTERM);
+    ``on_ready(worker_id)`` is called once it serves."""
     stop = stop or threading.Event()
-    _Worker(cfg, worker_id or new_worker_id(), stop).serve()
+    _Worker(cfg, worker_id or new_worker_id(), stop, on_ready).serve()
 
 
-def _child(cfg: WorkerConfig, parent_pid: int) -> None:
+def _child(cfg: WorkerConfig, parent_pid: int, slot: int = 0, reports=None) -> None:
     from skillbus.cli import LOG_FORMAT
 
     logging.basicConfig(level=cfg.log_level, format=LOG_FORMAT)
@@ -302,7 +319,12 @@ def _child(cfg: WorkerConfig, parent_pid: int) -> None:
                 stop.set()
 
     threading.Thread(target=watch_parent, daemon=True).start()
-    serve(cfg, stop=stop)
+
+    def report(worker_id: str) -> None:  # to the parent, which writes the ready file
+        if reports is not None:
+            reports.put((slot, worker_id, os.getpid()))
+
+    serve(cfg, stop=stop, on_ready=report)
 
 
 def run(cfg: WorkerConfig) -> int:
@@ -310,22 +332,48 @@ def run(cfg: WorkerConfig) -> int:
     stop = threading.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: stop.set())
+    ready = ReadyFile(cfg.ready_file)
     if cfg.processes == 1:
-        serve(cfg, stop=stop)
+        try:
+            serve(cfg, stop=stop, on_ready=lambda wid: ready.write(
+                "worker", processes=1, workers=[{"id": wid, "pid": os.getpid()}]))
+        finally:
+            ready.remove()
         return 0
     ctx = multiprocessing.get_context("spawn")
-    children = [ctx.Process(target=_child, args=(cfg, os.getpid()), daemon=False) for _ in range(cfg.processes)]
-    for c in children:
-        c.start()
+    # Each child reports (slot, worker id, pid) once it serves; None: no ready file, no reports.
+    reports = ctx.Queue() if cfg.ready_file is not None else None
+    serving: dict[int, dict] = {}  # slot -> {"id", "pid"} of the children that serve
+
+    def start_child(slot: int):
+        child = ctx.Process(target=_child, args=(cfg, os.getpid(), slot, reports), daemon=False)
+        child.start()
+        return child
+
+    children = [start_child(i) for i in range(cfg.processes)]
     log.info("started %d worker processes: %s", len(children), ", ".join(str(c.pid) for c in children))
     try:
-        while not stop.wait(0.5):
+        # Polled faster while the ready file waits for a child's report.
+        while not stop.wait(0.5 if reports is None or len(serving) == len(children) else 0.05):
+            changed = False
+            while reports is not None:
+                try:
+                    slot, worker_id, pid = reports.get_nowait()
+                except queue.Empty:
+                    break
+                if children[slot].pid == pid:  # not the late report of a replaced process
+                    serving[slot] = {"id": worker_id, "pid": pid}
+                    changed = True
             for i, c in enumerate(children):
                 if not c.is_alive():  # a crashed worker is replaced; its jobs are re-dispatched
                     log.warning("worker process %s exited with %s; starting a new one", c.pid, c.exitcode)
-                    children[i] = ctx.Process(target=_child, args=(cfg, os.getpid()), daemon=False)
-                    children[i].start()
+                    if serving.pop(i, None) is not None:
+                        ready.remove()  # until its replacement serves
+                    children[i] = start_child(i)
+            if changed and len(serving) == len(children):
+                ready.write("worker", processes=len(children), workers=[serving[i] for i in sorted(serving)])
     finally:
+        ready.remove()
         for c in children:
             if c.is_alive():
                 c.terminate()

@@ -47,7 +47,7 @@ def _cmd_router(args: argparse.Namespace) -> int:
     from .router import run_router
     from .transport import transport_from_args
 
-    return run_router(transport_from_args(args))
+    return run_router(transport_from_args(args), ready_file=args.ready_file)
 
 
 def _cmd_worker(args: argparse.Namespace) -> int:
@@ -126,8 +126,10 @@ def _check_args(p: argparse.ArgumentParser) -> None:
 
 
 def _router_args(p: argparse.ArgumentParser) -> None:
+    from .ready import add_ready_file_arg
     from .transport import add_transport_args
 
+    add_ready_file_arg(p, "the router listens")
     add_transport_args(p, mode="router")
 
 
