@@ -36,17 +36,20 @@ demo: $(STAMP)
 
 # Two test processes (pytest-xdist), each taking whole files (module fixtures, the fixed
 # ports of the viewer tests): most tests wait on services they started, so on 2 cores
-# this halves the time (1242 s -> 707 s measured). TEST_JOBS=1 runs them one by one.
+# this halves the time (1242 s -> 707 s measured). Files go out longest first
+# (tests/conftest.py, FILE_SECONDS; --no-loadscope-reorder keeps that order).
+# TEST_JOBS=1 runs them one by one.
 TEST_JOBS ?= 2
+XDIST = -n $(TEST_JOBS) --dist loadfile --no-loadscope-reorder
 
 test: lint
-	$(BIN)/python -m pytest -q -n $(TEST_JOBS) --dist loadfile --durations=15
+	$(BIN)/python -m pytest -q $(XDIST) --durations=15
 
 # The inner loop: everything but the tests marked slow (whole learning runs, several
 # processes), and a tenth of each fuzz test's examples; make test runs them all and is
 # what CI runs.
 test-fast: lint
-	SKILLBUS_FUZZ_SCALE=0.1 $(BIN)/python -m pytest -q -n $(TEST_JOBS) --dist loadfile -m "not slow" --durations=10
+	SKILLBUS_FUZZ_SCALE=0.1 $(BIN)/python -m pytest -q $(XDIST) -m "not slow" --durations=10
 
 lint: $(STAMP)
 	$(BIN)/ruff check shared services tests benchmarks

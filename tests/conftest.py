@@ -32,6 +32,30 @@ def wait_for(predicate, timeout: float, what: str, interval: float = 0.05):
     raise AssertionError(f"timed out after {timeout} s waiting for {what}")
 
 
+# Seconds each slow test file took (pytest --junitxml, 2 processes, 2026-12-17), for the
+# order in which `make test` hands whole files to its two processes (--dist loadfile
+# --no-loadscope-reorder): longest first, so that no long file starts last and runs
+# alone at the end (xdist's default order, by number of tests, put the few long tests
+# last: 56 s of one idle core here). A file missing here counts as quick; a stale number
+# costs time, never a result.
+FILE_SECONDS = {
+    "test_distributed.py": 194, "test_overlap.py": 88, "test_viz_viewers.py": 84, "test_resume.py": 78,
+    "test_soak.py": 71, "test_roles.py": 66, "test_fuzz.py": 64, "test_wan.py": 59, "test_cartesian.py": 56,
+    "test_recorder.py": 54, "test_viz.py": 52, "test_trust.py": 43, "test_learning.py": 40,
+    "test_robustness.py": 27, "test_loop_best.py": 24, "test_access.py": 22, "test_ros2_live.py": 17,
+    "test_ready.py": 14, "test_profiles.py": 13, "test_fpenv.py": 11, "test_export.py": 11,
+    "test_ideal_reference.py": 9, "test_rosbag.py": 9, "test_learners_extra.py": 8, "test_deploy.py": 7,
+}
+
+
+def pytest_collection_modifyitems(config, items):
+    weight = {}
+    for item in items:
+        weight.setdefault(item.path.name, FILE_SECONDS.get(item.path.name, 0))
+    order = {name: i for i, name in enumerate(weight)}  # ties keep collection order
+    items.sort(key=lambda item: (-weight[item.path.name], order[item.path.name]))
+
+
 class Services(harness.Services):
     """The test's services (skillbus.harness): logs and ready files in its tmp_path, which
     is also the services' working folder; ``cli`` runs from the checkout.

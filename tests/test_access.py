@@ -14,7 +14,7 @@ import pytest
 from skillbus.runs import read_run
 from skillbus.transport import TransportConfig, open_session
 
-from .conftest import ROOT, free_port, wait_for
+from .conftest import ROOT, free_port
 
 TASK = ROOT / "tasks" / "paper_5_1.toml"
 pytestmark = pytest.mark.slow
@@ -22,8 +22,7 @@ pytestmark = pytest.mark.slow
 
 def _router(services, config: Path, endpoint: str) -> None:
     services.endpoint = endpoint
-    _, log = services.start("router", "--config", str(config), name="router")
-    wait_for(lambda: b"listening" in log.read_bytes(), 20, "the router to listen")
+    services.start_service("router", "--config", str(config), name="router", what="the router to listen", timeout=20)
 
 
 def _client_config(path: Path, body: str) -> Path:
@@ -65,8 +64,8 @@ def test_user_password_authentication(services, tmp_path):
     learner_cfg = _client_config(tmp_path / "learner.json5", auth("learner", "right-learner"))
     wrong_cfg = _client_config(tmp_path / "wrong.json5", auth("worker", "wrong"))
 
-    _, wlog = services.start("worker", "-n", "1", "--config", str(worker_cfg), "--connect", endpoint, name="worker")
-    wait_for(lambda: b"serving" in wlog.read_bytes(), 30, "the authenticated worker to serve")
+    services.start_service("worker", "-n", "1", "--config", str(worker_cfg), "--connect", endpoint, name="worker",
+                           what="the authenticated worker to serve", timeout=30)
     meta = _learn_through(services, tmp_path, learner_cfg)
     assert meta["status"] == "finished" and meta["rollouts"] == 20
 
@@ -90,8 +89,8 @@ def test_tls(services, tmp_path):
     _router(services, router_cfg, endpoint)
     client_cfg = _client_config(tmp_path / "client.json5",
                                 f'transport: {{ link: {{ tls: {{ root_ca_certificate: "{certs / "ca-cert.pem"}" }} }} }}')
-    _, wlog = services.start("worker", "-n", "1", "--config", str(client_cfg), "--connect", endpoint, name="worker")
-    wait_for(lambda: b"serving" in wlog.read_bytes(), 30, "the TLS worker to serve")
+    services.start_service("worker", "-n", "1", "--config", str(client_cfg), "--connect", endpoint, name="worker",
+                           what="the TLS worker to serve", timeout=30)
     meta = _learn_through(services, tmp_path, client_cfg)
     assert meta["status"] == "finished" and meta["rollouts"] == 20
 

@@ -121,8 +121,8 @@ def start_acl_router_mtls(services: Services, tmp_path: Path) -> dict[str, Path]
 
 
 def _start_router(services: Services, config: Path) -> None:
-    _, log = services.start("router", "--config", str(config), "--listen", services.endpoint, name="router")
-    wait_for(lambda: b"listening" in log.read_bytes(), 20, "the router with roles to listen")
+    services.start_service("router", "--config", str(config), "--listen", services.endpoint, name="router",
+                           what="the router with roles to listen", timeout=20)
 
 
 class Inbox:
@@ -452,14 +452,12 @@ def test_a_whole_run_with_every_service_in_its_role(services, tmp_path):
     configs = start_acl_router(services, tmp_path)
     endpoint = services.endpoint
     as_ = lambda who: ("--config", str(configs[who]), "--connect", endpoint)
-    _, recorder_log = services.start("recorder", "--db", str(tmp_path / "demos.sqlite"), *as_("recorder"),
-                                     name="recorder")
-    wait_for(lambda: b"recorder serving" in recorder_log.read_bytes(), 30, "the recorder to serve")
+    services.start_service("recorder", "--db", str(tmp_path / "demos.sqlite"), *as_("recorder"), name="recorder",
+                           what="the recorder to serve", timeout=30)
     stored = services.cli("demos", "simulate", "--task", str(TASK), *as_("cli"))
     assert stored.returncode == 0, stored.stderr
     assert "stored 10 simulated demonstration(s) of skill ur5_sweep" in stored.stdout
-    _, worker_log = services.start("worker", "-n", "1", *as_("worker"), name="worker")
-    wait_for(lambda: b"serving" in worker_log.read_bytes(), 30, "the worker to serve")
+    services.start_service("worker", "-n", "1", *as_("worker"), name="worker", what="the worker to serve", timeout=30)
     status = services.cli("status", *as_("cli"))
     assert status.returncode == 0 and "1 worker(s) alive" in status.stdout, status.stdout + status.stderr
     denied = services.cli("status", *as_("worker"))  # a worker may not list the workers: it sees none
