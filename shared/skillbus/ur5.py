@@ -20,7 +20,6 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.signal import lfilter
 
 
 def _quiet_import_pybullet():
@@ -439,6 +438,9 @@ def servo_target(q_cmd: np.ndarray, start: np.ndarray, config: SimConfig) -> np.
     delay = config.command_delay_cycles
     held = q_cmd[np.clip(np.arange(1, n_steps) - delay, 0, None)]
     held[: max(0, delay - 1)] = start  # nothing has arrived yet: the target stays where the arm is
+    # Imported here: scipy.signal takes 1.5 s to import, and only the UR profiles filter.
+    from scipy.signal import lfilter
+
     out = np.empty_like(q_cmd)
     out[0] = start
     x = held
