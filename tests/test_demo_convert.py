@@ -289,3 +289,31 @@ def test_only_messages_and_demo_convert_build_demo_items():
     builders = [path.relative_to(ROOT) for folder in ("shared", "services") for path in (ROOT / folder).rglob("*.py")
                 if path not in allowed and re.search(r"\bDemoItem\(", path.read_text())]
     assert builders == []
+
+
+def test_meta_json_nested_too_deeply_is_a_demo_error():
+    t, q = trajectory(0.1)
+    deep = "[" * 20_000 + "]" * 20_000  # 40 kB: within the wire's 64 KiB for meta_json, too deep for json.loads
+    item = decode(encode(DemoUpload("pick", (DemoItem(source="x.csv", fmt="csv", units="rad", t=t, q=q,
+                                                      meta_json=deep),))), DemoUpload).demos[0]
+    with pytest.raises(DemoError, match=re.escape("demo 'x.csv': meta_json is nested too deeply")):
+        raw_from_item(item)
+
+
+# ------------------------------------------------- checks before the network
+def _demos_cli(capsys, *args: str) -> tuple[int, str]:
+    """`skillbus demos ...` in this process, against a port where no router listens."""
+    from skillbus.cli import main
+
+    code = main(["demos", *args, "--connect", "tcp/127.0.0.1:9"])
+    return code, capsys.readouterr().err
+
+
+def test_export_format_and_simulate_task_are_checked_before_connecting(tmp_path, capsys):
+    code, err = _demos_cli(capsys, "export", "1", "--out", str(tmp_path / "demo.txt"))
+    assert code == 2 and "cannot tell the export format from" in err and "Zenoh" not in err
+    assert not (tmp_path / "demo.txt").exists()
+    bad = tmp_path / "bad.toml"
+    bad.write_text("schema = 1\nname = 'x'\n")
+    code, err = _demos_cli(capsys, "simulate", "--task", str(bad))
+    assert code == 2 and str(bad) in err and "Zenoh" not in err

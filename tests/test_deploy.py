@@ -497,6 +497,11 @@ def test_k8s_manifests_fit_together():
             assert float(option(argv, "--connect-timeout")) != 0
             host, _, port = option(argv, "--connect").removeprefix("tls/").rpartition(":")
             assert host in services and int(port) == services[host]["spec"]["ports"][0]["port"]
+            if command in ("worker", "recorder"):  # ready once it serves: its ready file, on a writable volume
+                ready = option(argv, "--ready-file")
+                assert container["readinessProbe"]["exec"]["command"] == ["test", "-f", ready], file
+                assert any(ready.startswith(m["mountPath"] + "/") and "emptyDir" in volumes[m["name"]]
+                           for m in container["volumeMounts"]), file
     job = next(doc for _, doc in workloads if doc["kind"] == "Job")
     assert job["spec"]["template"]["spec"]["restartPolicy"] == "Never"
     assert "--out" not in job["spec"]["template"]["spec"]["containers"][0]["args"]  # a new run folder per run

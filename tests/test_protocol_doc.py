@@ -279,7 +279,7 @@ def test_examples_fit_the_example_task():
     for e in examples:
         if e["type"] == "job":
             assert e["task_digest"] == task.digest()
-            assert e["weights"]["shape"] == [6 * task.promp.n_basis] == [len(e["weights"]["data"])]
+            assert e["weights"]["shape"] == [task.n_weights] == [len(e["weights"]["data"])]
         if e["type"] == "task":
             assert e["source"] == toml_block.text
             assert e["digest"] == digests[e.get("profile")]

@@ -44,7 +44,7 @@ def test_soak_16_workers_10000_rollouts(services, tmp_path):
     # idle workers duplicate stragglers by design, and the duplicates are never accepted).
     evaluator = BusEvaluator(session, "soak", task, BusConfig(rollout_timeout=30, backup_tasks=False), status)
     rng = np.random.default_rng(0)
-    base = 0.01 * rng.standard_normal(6 * task.promp.n_basis) + np.repeat(np.array(task.skill.start), 31)
+    base = 0.01 * rng.standard_normal(task.n_weights) + np.repeat(np.array(task.skill.start), task.promp.n_basis)
     try:
         # Warm-up: every worker fetches the task and loads its simulator (~60 MB) once.
         for _ in range(3):

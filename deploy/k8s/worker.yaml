@@ -32,7 +32,11 @@ spec:
           image: skillbus-worker:latest
           imagePullPolicy: IfNotPresent
           args: ["worker", "-n", "1", "--config", "deploy/secrets/client-worker.json5",
-                 "--connect", "tls/skillbus-router:7447", "--connect-timeout", "120"]
+                 "--connect", "tls/skillbus-router:7447", "--connect-timeout", "120", "--ready-file", "/tmp/ready"]
+          # Ready once it serves (skillbus.ready): the file is written then, and removed when it stops.
+          readinessProbe:
+            exec: { command: ["test", "-f", "/tmp/ready"] }
+            periodSeconds: 2
           resources:
             requests: { cpu: "1", memory: 512Mi }
             limits: { memory: 1Gi }

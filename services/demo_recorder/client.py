@@ -389,15 +389,15 @@ def _import(args: argparse.Namespace) -> None:
 
 
 def _simulate(args: argparse.Namespace) -> None:
+    task = load_task(args.task)  # a bad task file is reported before any network traffic
+    s = task.skill
+    n = args.n if args.n is not None else s.n_demos
+    seed = args.seed if args.seed is not None else s.demo_seed
+    skill = args.skill or s.name
+    demos = simulate_demos(s.start, s.goal, s.duration, n, np.random.default_rng(seed), variation=s.demo_variation)
+    raws = [raw_from_demo(d, source=f"simulated-{seed}-{i:03d}", fmt="simulated",
+                          meta={"seed": seed, "index": i, "task": str(args.task)}) for i, d in enumerate(demos)]
     with _recorder(args) as client:
-        task = load_task(args.task)
-        s = task.skill
-        n = args.n if args.n is not None else s.n_demos
-        seed = args.seed if args.seed is not None else s.demo_seed
-        skill = args.skill or s.name
-        demos = simulate_demos(s.start, s.goal, s.duration, n, np.random.default_rng(seed), variation=s.demo_variation)
-        raws = [raw_from_demo(d, source=f"simulated-{seed}-{i:03d}", fmt="simulated",
-                              meta={"seed": seed, "index": i, "task": str(args.task)}) for i, d in enumerate(demos)]
         _print_reply(client.upload(skill, raws), f"simulated demonstration(s) of skill {skill}")
 
 
@@ -443,11 +443,11 @@ def _show(args: argparse.Namespace) -> None:
 
 
 def _export(args: argparse.Namespace) -> None:
+    fmt = args.fmt or args.out.suffix.lstrip(".")
+    if fmt not in WRITE_FORMATS:  # before any network traffic
+        raise DemoError(f"cannot tell the export format from '{args.out}'; use --format json, csv or npz")
     with _recorder(args) as client:
         (item,) = client.get(ids=[args.id])
-        fmt = args.fmt or args.out.suffix.lstrip(".")
-        if fmt not in WRITE_FORMATS:
-            raise DemoError(f"cannot tell the export format from '{args.out}'; use --format json, csv or npz")
         write_demo_file(raw_from_item(item), args.out, fmt)
         print(f"wrote demo {item.id} to {args.out}")
 

@@ -225,7 +225,7 @@ class _Worker:
             return
         try:
             task = self._task(job.task_digest)
-            expected = 6 * task.promp.n_basis
+            expected = task.n_weights
             if job.weights.shape != (expected,):
                 raise MessageError(f"weights have shape {job.weights.shape}, expected ({expected},) for task {task.name}")
             log.debug("start %s/%d/%d/%d", job.run_id, job.batch, job.index, job.attempt)

@@ -87,6 +87,9 @@ def raw_from_item(item: DemoItem) -> RawDemo:
         meta = json.loads(item.meta_json)
     except ValueError as exc:
         raise DemoError(f"demo '{item.source}': meta_json is not JSON ({exc})") from None
+    except RecursionError:  # e.g. 10,000 nested lists: within the 64 KiB limit, too deep to parse
+        raise DemoError(f"demo '{item.source}': meta_json is nested too deeply, expected a flat JSON object "
+                        "of provenance (source, seed, ...)") from None
     if not isinstance(meta, dict):
         raise DemoError(f"demo '{item.source}': meta_json must be a JSON object")
     if "line_runs" in meta:
