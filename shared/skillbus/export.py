@@ -352,9 +352,9 @@ def load_trajectory(run: str | Path, rate: float = 125.0, best: bool = False,
         raise ExportError(f"{run}/result.npz has no {key}")
     weights = np.asarray(arrays[key], dtype=float)
     n_basis = task.promp.n_basis
-    if weights.shape != (N_JOINTS * n_basis,) or not np.all(np.isfinite(weights)):
+    if weights.shape != (task.n_weights,) or not np.all(np.isfinite(weights)):
         raise ExportError(f"{run}/result.npz: {key} have shape {weights.shape} or non-finite values, "
-                          f"expected {N_JOINTS * n_basis} finite weights")
+                          f"expected {task.n_weights} finite weights")
     summary = meta.get("best" if best else "final") or {}
     stop = summary.get("protective_stop")
     if stop:

@@ -19,7 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .costs import CostResult, via_point_cost
-from .messages import EXECUTION_FIELDS, Result
+from .messages import Result
 from .profiles import ProtectiveStop, SimConfig
 from .promp import BasisFunctions
 from .task import Task
@@ -112,7 +112,6 @@ def from_message(result: Result) -> RolloutResult:
     execution = q_cmd = None
     if result.execution is not None:
         e = result.execution
-        assert set(e) == set(EXECUTION_FIELDS)  # Result.from_wire checks it
         execution = Execution(t=e["t"], q=e["q"], qd=e["qd"], qdd=e["qdd"], torque=e["torque"], stop=result.stop)
         q_cmd = e["q_commanded"]
     return RolloutResult(cost=cost, tracking_error=result.tracking_error, execution=execution, q_commanded=q_cmd,
