@@ -4,8 +4,8 @@
 the sans-I/O dispatcher (skillbus.dispatch, whose docstring lists every rule: credits,
 liveliness, windows, placement, deadlines, backup tasks, acceptance, trust). The adapter
 only translates: Zenoh messages into the dispatcher's events, its actions into puts
-(``Send``), in-process checks (``Verify``, on a thread of its own with its own
-simulator) and errors (``Fail``), and logs the quarantines.
+(``Send``), the learner's own reference roll-outs (``Verify``, in a child process:
+skillbus_learner.checker) and errors (``Fail``), and logs the quarantines.
 
 The results are put back in index order, so the learner sees exactly what the
 in-process evaluator gives: the same weights, bit for bit, whatever ran where.
@@ -13,9 +13,9 @@ in-process evaluator gives: the same weights, bit for bit, whatever ran where.
 
 from __future__ import annotations
 
-import hashlib
 import logging
 import queue
+import secrets
 import threading
 import time
 from dataclasses import dataclass, replace
@@ -26,10 +26,12 @@ import numpy as np
 from skillbus.dispatch import DispatchConfig, Dispatcher, Fail, Quarantine, Send, Verify
 from skillbus.errors import SkillbusError, UsageError
 from skillbus.messages import Credit, Job, MessageError, Result, Status, TaskBlob, decode, encode
-from skillbus.rollout import RolloutResult, fingerprint, from_message, rollout
+from skillbus.rollout import RolloutResult, fingerprint, from_message
 from skillbus.task import Task
 from skillbus.transport import keys, put, serve_queries, subscribe_liveliness_to_queue, subscribe_to_queue
 from skillbus.ur5_model import N_JOINTS
+
+from .checker import ReferenceChecker
 
 __all__ = ["BusConfig", "BusEvaluator", "NoWorkersError", "RolloutFailedError", "fingerprint"]
 
@@ -109,8 +111,11 @@ class BusEvaluator:
         self.config = config
         self.status = status
         self.inbox: queue.Queue = queue.Queue()
-        seed = int.from_bytes(hashlib.sha256(run_id.encode()).digest()[:4], "big")
-        self.dispatcher = Dispatcher(config.dispatch(seed))
+        # Which results are spot-checked is keyed by a secret of this evaluator: derived from
+        # the run id (which every job carries), a worker could tell which of its answers
+        # will be checked and lie only in the others. Which ones are checked never changes
+        # a learned weight, so the secret costs no determinism.
+        self.dispatcher = Dispatcher(config.dispatch(secrets.randbits(64)))
         # Batch numbers start from the clock (microseconds): a learner resumed on the same
         # run id never mistakes a result meant for its killed predecessor for one of its own.
         self.batch = time.time_ns() // 1000
@@ -121,10 +126,12 @@ class BusEvaluator:
         self._task_blob = encode(TaskBlob(task.digest(), task.source, task.profile_override))
         self._weights = np.zeros((0, 0))
         self._keep: list[bool] = []
-        # In-process checks (Verify) run on a thread with its own simulator.
-        self._checks: queue.Queue = queue.Queue()
-        self._checker = threading.Thread(target=self._check_loop, daemon=True)
-        self._checker.start()
+        # The reference roll-outs of trust checks (Verify) run in a child process (on a
+        # thread here they held the GIL and starved the dispatch), started now so that it
+        # is ready by the time the first results come back.
+        self._checker = ReferenceChecker(task, self.inbox)
+        if config.verify_first > 0 or config.verify_rate > 0:
+            self._checker.start()
         # Workers alive now. Asked before the liveliness subscriber is declared: once it
         # is, zenoh 1.10 answers this session's liveliness queries with nothing.
         now = time.monotonic()
@@ -205,12 +212,20 @@ class BusEvaluator:
         put(self.session, keys.status(self.run_id), encode(self.status))
         self._last_status = time.monotonic()
 
+    def wait_ready(self, timeout: float = 30.0) -> bool:
+        """Wait until the learner can check results (its checker process has its simulator
+        built): True at once when trust checks are off. A run never needs this (its first
+        checks wait for the checker); a benchmark calls it, as it warms its pools."""
+        cfg = self.config
+        if cfg.verify_first == 0 and cfg.verify_rate == 0:
+            return True
+        return self._checker.wait_ready(timeout)
+
     def close(self) -> None:
         self._stop.set()
-        self._checks.put(None)
         for t in self._threads:
             t.join(timeout=2.0)
-        self._checker.join(timeout=5.0)
+        self._checker.close()
         for s in self._subs:
             s.undeclare()
         for q in self._queryables:
@@ -272,8 +287,8 @@ class BusEvaluator:
                           self._weights[action.index], self._keep[action.index])
                 put(self.session, keys.job(action.worker), encode(job))
             elif isinstance(action, Verify):
-                self._checks.put((self.batch, action.index, self._weights[action.index].copy(),
-                                  self._keep[action.index]))
+                self._checker.check(self.batch, action.index, self._weights[action.index].copy(),
+                                    self._keep[action.index])
             elif isinstance(action, Quarantine):
                 log.error("worker %s quarantined for run %s: its result for roll-out %d/%d does not match "
                           "the in-process roll-out (fingerprints %s, expected %s); its results are discarded "
@@ -284,30 +299,6 @@ class BusEvaluator:
             elif isinstance(action, Fail):
                 self.publish_status(state="failed", message=action.message)
                 raise RolloutFailedError(action.message)
-
-    def _check_loop(self) -> None:
-        """Roll out what the dispatcher wants checked, on a simulator of this thread's own."""
-        from skillbus.ur5 import UR5Sim
-
-        sim = None
-        try:
-            while True:
-                item = self._checks.get()
-                if item is None:
-                    return
-                batch, index, weights, keep = item
-                if sim is None:
-                    sim = UR5Sim(self.task.sim)
-                try:
-                    r = rollout(self.task, weights, keep_execution=keep, sim=sim)
-                except Exception as exc:  # a reference that fails is a bug: fail the run with it
-                    log.exception("in-process check of roll-out %d/%d failed", batch, index)
-                    self.inbox.put(("check_failed", str(index), f"{type(exc).__name__}: {exc}"))
-                    continue
-                self.inbox.put(("reference", str(batch), (index, r)))
-        finally:
-            if sim is not None:
-                sim.close()
 
     def _handle(self, event) -> None:
         tag, key, payload = event
@@ -334,7 +325,7 @@ class BusEvaluator:
                 self._apply(d.on_reference(index, fingerprint(r), r, now))
             return
         if tag == "check_failed":
-            raise RolloutFailedError(f"the in-process check of roll-out {key} failed: {payload}")
+            raise RolloutFailedError(f"the learner's check of roll-out {key} failed: {payload}")
         if tag == "credit":
             try:
                 credit = decode(payload, Credit)

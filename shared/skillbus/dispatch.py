@@ -51,9 +51,10 @@ The rules, each tested in tests/test_dispatch.py:
    the run fails naming it.
 8. **Trust by determinism.** A roll-out is a pure function of (task, weights), so a
    result can be checked by computing it again elsewhere (``Verify`` action: the
-   adapter rolls it out in the learner's process and reports its fingerprint). A
+   adapter rolls it out in the learner's checker process and reports its fingerprint). A
    worker's first ``verify_first`` results are checked before any is used; after that
-   a deterministic pseudo-random ``verify_rate`` share of them. Which ones is known when a
+   a pseudo-random ``verify_rate`` share of them, keyed by ``seed`` (which the adapter
+   keeps secret, so that a worker cannot tell which of its answers will be checked). Which ones is known when a
    job is sent, so its check starts then (the reference is computed while the worker
    computes). A checked result is held until its check returns, so no update ever uses a
    result that failed one. A mismatch
@@ -114,7 +115,9 @@ class DispatchConfig:
     backup_tasks : bool
         Let idle workers run duplicates of the slowest outstanding roll-outs.
     seed : int
-        Seeds which results are spot-checked (not the results themselves).
+        Keys which results are spot-checked (not the results themselves). Keep it from
+        the workers, or they can tell which of their answers will be checked: the
+        learner's adapter draws a secret one per run.
     """
 
     rollout_timeout: float = 10.0
@@ -154,7 +157,7 @@ class Send:
 
 @dataclass(frozen=True)
 class Verify:
-    """Roll out ``index`` where it is trusted (the learner's process) and report its
+    """Roll out ``index`` where it is trusted (the learner's checker process) and report its
     fingerprint with :meth:`Dispatcher.on_reference`."""
 
     index: int

@@ -1,0 +1,106 @@
+"""The learner's checker process (skillbus_learner.checker): the trust checks' references.
+
+Real spawned processes and real roll-outs: the reference must be the learner's own
+roll-out bit for bit, and a checker that dies must fail the run loudly, never leave a
+check unanswered (the dispatcher would hold the batch for ever).
+"""
+
+from __future__ import annotations
+
+import os
+import queue
+import signal
+
+import numpy as np
+import pytest
+
+from skillbus.rollout import fingerprint, rollout
+from skillbus.task import load_task
+from skillbus_learner.checker import ReferenceChecker
+
+from .conftest import ROOT
+
+
+@pytest.fixture(scope="module")
+def task():
+    return load_task(ROOT / "tasks" / "paper_5_1.toml", profile="ur5-cb3")
+
+
+def _weights(task, scale: float, seed: int) -> np.ndarray:
+    mean = np.repeat(np.array(task.skill.start), task.promp.n_basis)
+    return mean + scale * np.random.default_rng(seed).standard_normal(task.n_weights)
+
+
+def test_references_are_the_learners_own_rollouts_bit_for_bit(task):
+    inbox: queue.Queue = queue.Queue()
+    checker = ReferenceChecker(task, inbox)
+    try:
+        assert checker.wait_ready(60.0)
+        cases = [(0, _weights(task, 0.01, 1), False), (1, _weights(task, 0.02, 2), True)]
+        for index, w, keep in cases:
+            checker.check(7, index, w, keep)
+        for index, w, keep in cases:
+            tag, batch, (got_index, r) = inbox.get(timeout=60.0)
+            assert (tag, batch, got_index) == ("reference", "7", index)
+            mine = rollout(task, w, keep_execution=keep)
+            assert fingerprint(r) == fingerprint(mine)
+            assert np.array_equal(r.cost.per_step, mine.cost.per_step)
+            assert (r.execution is not None) == keep
+            if keep:
+                assert np.array_equal(r.execution.q, mine.execution.q)
+    finally:
+        checker.close()
+    assert not checker._process.is_alive()
+
+
+def test_a_dead_checker_fails_every_check_instead_of_leaving_it_unanswered(task):
+    inbox: queue.Queue = queue.Queue()
+    checker = ReferenceChecker(task, inbox)
+    try:
+        assert checker.wait_ready(60.0)
+        os.kill(checker._process.pid, signal.SIGKILL)
+        checker._process.join(timeout=10.0)
+        checker.check(3, 0, _weights(task, 0.01, 3), False)  # sent to a dead child
+        tag, key, message = inbox.get(timeout=10.0)
+        assert (tag, key) == ("check_failed", "3/0")
+        assert "checker process ended" in message and "-9" in message
+        checker.check(3, 1, _weights(task, 0.01, 4), False)  # asked after it died
+        tag, key, message = inbox.get(timeout=10.0)
+        assert (tag, key) == ("check_failed", "3/1") and "checker process ended" in message
+    finally:
+        checker.close()
+
+
+def test_nothing_is_started_until_a_check_is_needed(task):
+    checker = ReferenceChecker(task, queue.Queue())
+    checker.close()  # never started: nothing to stop
+    assert checker._process is None
+
+
+def test_each_evaluator_keys_its_spot_checks_with_a_secret_and_stops_its_checker(services, task):
+    """Which results are spot-checked must not follow from the run id (every job carries
+    it): two evaluators of one run draw different keys. And an evaluator's checker process
+    lives exactly as long as it does, started only when checks are on."""
+    from skillbus.messages import Status
+    from skillbus.transport import TransportConfig, open_session
+    from skillbus_learner.bus import BusConfig, BusEvaluator
+
+    endpoint = services.router()
+    status = Status.initial("same-run", task.name, "pi2", state="running")
+    session = open_session(TransportConfig(connect=(endpoint,)))
+    try:
+        first = BusEvaluator(session, "same-run", task, BusConfig(), status)
+        second = BusEvaluator(session, "same-run", task, BusConfig(), status)
+        unchecked = BusEvaluator(session, "same-run", task, BusConfig(verify_first=0, verify_rate=0.0), status)
+        try:
+            assert first.dispatcher.config.seed != second.dispatcher.config.seed
+            assert first.wait_ready(60.0) and second.wait_ready(60.0) and unchecked.wait_ready(0.0)
+            assert unchecked._checker._process is None
+            processes = [first._checker._process, second._checker._process]
+            assert all(p.is_alive() for p in processes)
+        finally:
+            for e in (first, second, unchecked):
+                e.close()
+        assert not any(p.is_alive() for p in processes)
+    finally:
+        session.close()
