@@ -2,20 +2,26 @@
 
 Whole learning runs, same run, same roll-outs: in-process, a multiprocessing Pool(2), Ray
 ActorPool(2) and the Zenoh rollout service with 2 workers (router and `skillbus worker -n 2` as
-processes on 127.0.0.1, the learner's BusEvaluator in this process). Bayesian-PI2 on
-tasks/paper_5_1.toml, seed 0, no Rerun. Reports the wall time of each, its speed-up over
-in-process, and checks that the learned weights are bit-identical. The four are run in
-turn, ``--repeats`` times, so that a change of load hits all of them alike; medians.
+processes on 127.0.0.1, the learner's BusEvaluator in this process), once with its trust
+checks at their defaults (or ``--verify-first``/``--verify-rate``) and once with none.
+Bayesian-PI2 on tasks/paper_5_1.toml, seed 0, no Rerun. Reports the wall time of each, its
+speed-up over in-process, and checks that the learned weights are bit-identical. The five
+are run in turn, ``--repeats`` times, so that a change of load hits all of them alike;
+medians.
 
 Ray (the bench extra) is the reference: a ``ray.util.ActorPool`` of 2 actors, each
 holding the task and a warmed simulator, ``map`` over the roll-outs of a batch (results
 in order). Ray is started locally (``ray.init(num_cpus=2)``, no dashboard) before the
-runs and its start is not timed.
+runs and its start is not timed. Every evaluator starts warm: the pools' processes and
+the bus's workers have built their simulators (a first evaluation before any timing), and
+the bus's checker process (skillbus_learner.checker) has started (``wait_ready``). What
+that start takes is reported apart (it is paid once per run, while the first batch runs).
 """
 
 from __future__ import annotations
 
 import argparse
+import functools
 import multiprocessing as mp
 import os
 import statistics
@@ -32,12 +38,18 @@ ROOT = Path(__file__).resolve().parents[1]
 TASK = ROOT / "tasks" / "paper_5_1.toml"
 
 
-def _pool_rollout(args):
-    from skillbus.rollout import rollout
+@functools.lru_cache(maxsize=4)
+def _pool_task(path: str):
     from skillbus.task import load_task
 
+    return load_task(path)  # once per pool process, as Ray's actors and the bus's workers hold theirs
+
+
+def _pool_rollout(args):
+    from skillbus.rollout import rollout
+
     path, weights, keep = args
-    return rollout(load_task(path), weights, keep_execution=keep)
+    return rollout(_pool_task(path), weights, keep_execution=keep)
 
 
 class PoolEvaluator:
@@ -93,8 +105,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--updates", type=int, default=20)
     parser.add_argument("--repeats", type=int, default=2)
     parser.add_argument("--verify-rate", type=float, default=None,
-                        help="the bus's spot-check rate (default BusConfig's 0.05); 0 with --verify-first 0: no checks")
-    parser.add_argument("--verify-first", type=int, default=None)
+                        help="the bus's spot-check rate (default BusConfig's 0.05)")
+    parser.add_argument("--verify-first", type=int, default=None,
+                        help="results of each worker checked before any is used (default BusConfig's 1)")
     args = parser.parse_args(argv)
 
     from skillbus.learning import InProcessEvaluator, learn, task_demos
@@ -112,21 +125,42 @@ def main(argv: list[str] | None = None) -> int:
         services.worker("workers", n=2)  # returns once both worker processes serve
         pool = PoolEvaluator(2)
         ray_pool = RayEvaluator(2)
-        session = open_session(TransportConfig(connect=(endpoint,)))
-        times: dict[str, list[float]] = {"in-process": [], "Pool(2)": [], "Ray ActorPool(2)": [], "bus, 2 workers": []}
+        # A session per BusEvaluator, as `skillbus learn` has: on a session that had a
+        # liveliness subscriber before, zenoh 1.10 answers the next evaluator's liveliness
+        # query with nothing, and it would wait for the workers' next credits.
+        sessions = [open_session(TransportConfig(connect=(endpoint,))) for _ in range(1 + 2 * args.repeats)]
+        fresh = iter(sessions)
+        times: dict[str, list[float]] = {"in-process": [], "Pool(2)": [], "Ray ActorPool(2)": [], "bus, 2 workers": [],
+                                         "bus, 2 workers, no checks": []}
         weights: dict[str, np.ndarray] = {}
+        counts: dict[str, dict] = {}
+        checker_start: list[float] = []
         try:
             warm = np.zeros((2, 186)) + np.repeat(np.array(task.skill.start), 31)
             pool.evaluate(task, warm)  # warm the pools
             ray_pool.evaluate(task, warm)
+            # and the bus's workers (each fetches the task and builds its simulator)
+            warm_bus = BusEvaluator(next(fresh), "warm", task, BusConfig(verify_first=0, verify_rate=0.0),
+                                    Status.initial("warm", task.name, "bayes-pi2", state="running"))
+            warm_bus.evaluate(task, np.repeat(warm, 3, axis=0))
+            warm_bus.close()
             for rep in range(args.repeats):
                 for name in times:
-                    if name == "bus, 2 workers":
-                        status = Status.initial(f"bench{rep}", task.name, "bayes-pi2", max_updates=args.updates,
+                    if name.startswith("bus"):
+                        run_id = f"bench{rep}" + ("n" if "no checks" in name else "")
+                        status = Status.initial(run_id, task.name, "bayes-pi2", max_updates=args.updates,
                                                 state="running")
-                        trust = {k: v for k, v in (("verify_rate", args.verify_rate),
-                                                   ("verify_first", args.verify_first)) if v is not None}
-                        evaluator = BusEvaluator(session, f"bench{rep}", task, BusConfig(**trust), status)
+                        if "no checks" in name:
+                            trust = {"verify_rate": 0.0, "verify_first": 0}
+                        else:
+                            trust = {k: v for k, v in (("verify_rate", args.verify_rate),
+                                                       ("verify_first", args.verify_first)) if v is not None}
+                        began = time.perf_counter()
+                        evaluator = BusEvaluator(next(fresh), run_id, task, BusConfig(**trust), status)
+                        # Its checker process started and warm, as the pools' processes are.
+                        assert evaluator.wait_ready(60.0), "the learner's checker did not start"
+                        if "no checks" not in name:
+                            checker_start.append(time.perf_counter() - began)
                     elif name == "Pool(2)":
                         evaluator = pool
                     elif name == "Ray ActorPool(2)":
@@ -138,13 +172,14 @@ def main(argv: list[str] | None = None) -> int:
                     times[name].append(time.perf_counter() - started)
                     weights[name] = result.weights
                     if isinstance(evaluator, BusEvaluator):
-                        counts = evaluator.counts
+                        counts[name] = evaluator.counts
                         evaluator.close()
                     print(f"repeat {rep} {name:15s} {times[name][-1]:6.2f} s", flush=True)
         finally:
             pool.close()
             ray_pool.close()
-            session.close()
+            for session in sessions:
+                session.close()
     finally:
         services.cleanup(timeout=30.0)
         logs.cleanup()
@@ -156,7 +191,11 @@ def main(argv: list[str] | None = None) -> int:
     for name, ts in times.items():
         t = statistics.median(ts)
         print(f"| {name} | {t:.2f} | {base / t:.2f}x |")
-    print(f"weights bit-identical across all: {same}; bus counts of the last run: {counts}")
+    print(f"weights bit-identical across all: {same}")
+    if checker_start:
+        print(f"the bus's checker process: started and ready in {statistics.median(checker_start):.2f} s (median)")
+    for name, c in counts.items():
+        print(f"{name}, counts of the last run: {c}")
     return 0 if same else 1
 
 

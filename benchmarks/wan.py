@@ -7,10 +7,12 @@ to this one by a user-space delay line that adds a fixed round trip).
 Bayesian-PI2 on tasks/paper_5_1.toml, seed 0, ``--updates`` updates (10 roll-outs each,
 plus the noise-free evaluation, overlapped with the batch). The learner's BusEvaluator
 runs in this process with the default BusConfig (trust checks on: a worker's first
-result is checked in this process before any is used, then 5 %); the router and every
+result is checked by the learner's checker process before any is used, then 5 %; the
+checker is started and warm before the timing starts, as the workers are); the router and every
 worker (``skillbus worker -n 1``, one per emulated machine) are processes. A scenario
 names its workers: ``local`` is a worker on this machine (127.0.0.1), ``remote@0.3`` one
-behind a link of 0.3 s round trip. Each scenario starts a fresh router and its workers,
+behind a link of 0.3 s round trip, ``remote@0.3/0.05`` the same link losing 5 % of the
+frames in each direction (seeded). Each scenario starts a fresh router and its workers,
 waits until they serve, runs the learner, and stops them. Scenarios run in turn,
 ``--repeats`` times (medians), so that a change of load hits all of them alike.
 
@@ -84,6 +86,8 @@ def run_scenario(spec: str, hosts: dict, task, demos, updates: int, tmp: Path, t
             time.sleep(1.0 + 2 * max((hosts[p].rtt for p in parts if p != "local"), default=0.0))
             status = Status.initial(tag, task.name, "bayes-pi2", max_updates=updates, state="running")
             bus = BusEvaluator(session, tag, task, BusConfig(), status)
+            if not bus.wait_ready(60.0):  # its checker process warm, as the workers are
+                raise RuntimeError(f"{spec}: the learner's checker process did not start")
             if len(bus.alive) != len(parts):
                 raise RuntimeError(f"{spec}: {len(bus.alive)} of {len(parts)} workers seen alive")
             counting = Counting(bus)
@@ -121,7 +125,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--updates", type=int, default=10)
     parser.add_argument("--repeats", type=int, default=2)
     parser.add_argument("--scenarios", nargs="+", default=DEFAULT_SCENARIOS,
-                        help="comma-separated workers: local, remote@RTT (s); e.g. local,remote@0.6")
+                        help="comma-separated workers: local, remote@RTT (s), remote@RTT/LOSS; e.g. local,remote@0.6")
     parser.add_argument("--verbose", action="store_true", help="per-worker round trip, roll-out time, results")
     args = parser.parse_args(argv)
 
@@ -148,7 +152,8 @@ def main(argv: list[str] | None = None) -> int:
             for part, n in want.items():
                 have = [k for k in hosts if k.split("#")[0] == part]
                 for j in range(len(have), n):
-                    hosts[f"{part}#{j}"] = wan.add_host(float(part.split("@")[1]))
+                    rtt, _, loss = part.split("@")[1].partition("/")
+                    hosts[f"{part}#{j}"] = wan.add_host(float(rtt), loss=float(loss or 0.0), seed=j)
         for rep in range(args.repeats):
             for spec in args.scenarios:
                 seen: dict[str, int] = {}
