@@ -108,6 +108,7 @@ def main(argv: list[str] | None = None) -> int:
                         help="the bus's spot-check rate (default BusConfig's 0.05)")
     parser.add_argument("--verify-first", type=int, default=None,
                         help="results of each worker checked before any is used (default BusConfig's 1)")
+    parser.add_argument("--no-backups", action="store_true", help="the bus without backup tasks")
     args = parser.parse_args(argv)
 
     from skillbus.learning import InProcessEvaluator, learn, task_demos
@@ -155,6 +156,8 @@ def main(argv: list[str] | None = None) -> int:
                         else:
                             trust = {k: v for k, v in (("verify_rate", args.verify_rate),
                                                        ("verify_first", args.verify_first)) if v is not None}
+                        if args.no_backups:
+                            trust["backup_tasks"] = False
                         began = time.perf_counter()
                         evaluator = BusEvaluator(next(fresh), run_id, task, BusConfig(**trust), status)
                         # Its checker process started and warm, as the pools' processes are.

@@ -20,6 +20,8 @@ from skillbus_learner.checker import ReferenceChecker
 
 from .conftest import ROOT
 
+pytestmark = pytest.mark.slow  # spawned processes and real roll-outs: about 8 s
+
 
 @pytest.fixture(scope="module")
 def task():

@@ -181,6 +181,24 @@ def test_a_remote_worker_helps_when_the_batch_is_long_enough():
     assert both.sent["remote"] > 0
 
 
+def _run_time(workers: dict[str, tuple[float, float]], batches: int = 10, size: int = 11) -> float:
+    c = Cluster(trusting(), workers)
+    for w in c.spec:
+        c.d.on_credit(w, 1, 0, 0.0)
+    return sum(c.run_batch(b, size) for b in range(1, batches + 1))
+
+
+@pytest.mark.parametrize("rtt, least", [(0.02, 1.7), (0.3, 1.0), (0.6, 0.95), (1.0, 0.95)])
+def test_adding_a_remote_worker_never_slows_a_run_of_the_dispatcher(rtt, least):
+    """Issue 14's targets for the dispatch alone, first batches included (its probes):
+    a run of 10 updates of 11 roll-outs (40 ms each; the local worker at 7 ms round trip,
+    as measured on this machine), one local worker, then the same plus one at ``rtt``.
+    docs/benchmarks.md section 8 gives the figures (1.79x, 1.13x, 0.995x, 0.995x)."""
+    local = {"local": (0.007, 0.04)}
+    speed_up = _run_time(local) / _run_time({**local, "remote": (rtt, 0.04)})
+    assert speed_up >= least
+
+
 # ---------------------------------------------------------------- rule 5: deadlines
 def test_a_roll_out_past_its_deadline_is_sent_again_and_the_first_result_wins():
     d = trusting(rollout_timeout=1.0, backup_tasks=False)
