@@ -106,3 +106,23 @@ def test_each_evaluator_keys_its_spot_checks_with_a_secret_and_stops_its_checker
         assert not any(p.is_alive() for p in processes)
     finally:
         session.close()
+
+
+def test_a_checker_that_cannot_start_says_so_at_once(task):
+    """A child that dies before it is ready (here: a task source it cannot parse) makes
+    wait_ready return False without waiting out its timeout, and every check fail."""
+    import time
+    from types import SimpleNamespace
+
+    broken = SimpleNamespace(source="[skill\nnot toml", profile_override=None, digest=lambda: "0" * 64)
+    inbox: queue.Queue = queue.Queue()
+    checker = ReferenceChecker(broken, inbox)
+    try:
+        began = time.monotonic()
+        assert not checker.wait_ready(60.0)
+        assert time.monotonic() - began < 30.0
+        checker.check(1, 0, _weights(task, 0.01, 5), False)
+        tag, key, message = inbox.get(timeout=10.0)
+        assert (tag, key) == ("check_failed", "1/0") and "exit code 1" in message
+    finally:
+        checker.close()

@@ -88,6 +88,7 @@ class ReferenceChecker:
         self._thread: threading.Thread | None = None
         self._process: Any = None
         self._ready = threading.Event()
+        self._settled = threading.Event()  # ready, or dead
         self._lock = threading.Lock()
         self._dead: str | None = None  # why the child is gone, once it is
 
@@ -116,9 +117,11 @@ class ReferenceChecker:
         self._thread.start()
 
     def wait_ready(self, timeout: float) -> bool:
-        """Start the child and wait until it can check (its simulator built); True if it can."""
+        """Start the child and wait until it can check (its simulator built); True if it can,
+        False if it died first or ``timeout`` passed."""
         self.start()
-        return self._ready.wait(timeout)
+        self._settled.wait(timeout)
+        return self._ready.is_set()
 
     def _relay(self, conn) -> None:
         """Send one request, wait for its answer (the GIL is free meanwhile), repeat."""
@@ -129,17 +132,14 @@ class ReferenceChecker:
                 self._fail(None, hello[2])
                 return
             self._ready.set()
+            self._settled.set()
             while True:
                 item = self._requests.get()
                 if item is None:
                     conn.send(None)
                     return
                 conn.send(item)
-                answer = conn.recv()
-                if answer[0] == "check_failed" and answer[1] == "-":
-                    self._fail(item, answer[2])
-                    return
-                self.inbox.put(answer)
+                self.inbox.put(conn.recv())
         except (EOFError, OSError) as exc:
             if item is not None or not self._ready.is_set():
                 self._process.join(timeout=1.0)  # reaped, so that its exit code is known
@@ -152,6 +152,7 @@ class ReferenceChecker:
         """The child is gone: fail the check in flight and every one asked for, now and later."""
         with self._lock:
             self._dead = message
+            self._settled.set()
             pending = [] if item is None else [item]
             while True:
                 try:
