@@ -152,14 +152,14 @@ def main(argv: list[str] | None = None) -> int:
                         status = Status.initial(run_id, task.name, "bayes-pi2", max_updates=args.updates,
                                                 state="running")
                         if "no checks" in name:
-                            trust = {"verify_rate": 0.0, "verify_first": 0}
+                            options: dict = {"verify_rate": 0.0, "verify_first": 0}
                         else:
-                            trust = {k: v for k, v in (("verify_rate", args.verify_rate),
-                                                       ("verify_first", args.verify_first)) if v is not None}
+                            options = {k: v for k, v in (("verify_rate", args.verify_rate),
+                                                         ("verify_first", args.verify_first)) if v is not None}
                         if args.no_backups:
-                            trust["backup_tasks"] = False
+                            options["backup_tasks"] = False
                         began = time.perf_counter()
-                        evaluator = BusEvaluator(next(fresh), run_id, task, BusConfig(**trust), status)
+                        evaluator = BusEvaluator(next(fresh), run_id, task, BusConfig(**options), status)
                         # Its checker process started and warm, as the pools' processes are.
                         assert evaluator.wait_ready(60.0), "the learner's checker did not start"
                         if "no checks" not in name:

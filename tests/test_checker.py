@@ -108,13 +108,17 @@ def test_each_evaluator_keys_its_spot_checks_with_a_secret_and_stops_its_checker
         session.close()
 
 
-def test_a_checker_that_cannot_start_says_so_at_once(task):
-    """A child that dies before it is ready (here: a task source it cannot parse) makes
+@pytest.mark.parametrize("source, says", [
+    ("[skill\nnot toml", "the learner's checker: task 000000000000"),  # refused: the parse error, named
+    (None, "exit code 1"),  # crashed before it was ready
+])
+def test_a_checker_that_cannot_start_says_so_at_once(task, source, says):
+    """A child that cannot start (a task source it cannot parse, or a crash) makes
     wait_ready return False without waiting out its timeout, and every check fail."""
     import time
     from types import SimpleNamespace
 
-    broken = SimpleNamespace(source="[skill\nnot toml", profile_override=None, digest=lambda: "0" * 64)
+    broken = SimpleNamespace(source=source, profile_override=None, digest=lambda: "0" * 64)
     inbox: queue.Queue = queue.Queue()
     checker = ReferenceChecker(broken, inbox)
     try:
@@ -123,6 +127,6 @@ def test_a_checker_that_cannot_start_says_so_at_once(task):
         assert time.monotonic() - began < 30.0
         checker.check(1, 0, _weights(task, 0.01, 5), False)
         tag, key, message = inbox.get(timeout=10.0)
-        assert (tag, key) == ("check_failed", "1/0") and "exit code 1" in message
+        assert (tag, key) == ("check_failed", "1/0") and says in message, message
     finally:
         checker.close()

@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from skillbus.task import SCHEMA_VERSION, Task, TaskError, load_task, parse_task
+from skillbus.task import SCHEMA_VERSION, Task, TaskError, load_task, parse_served_task, parse_task
 
 TASKS = Path(__file__).resolve().parents[1] / "tasks"
 TEXT_5_1 = (TASKS / "paper_5_1.toml").read_text()
@@ -191,3 +191,15 @@ def test_invalid_toml_message_gives_the_line():
 
 def test_task_error_is_a_value_error():
     assert issubclass(TaskError, ValueError)
+
+
+def test_a_served_task_is_parsed_only_under_its_own_digest():
+    """What a worker and the learner's checker run: the served source, checked against the
+    digest they were asked for (with the --profile it was served with)."""
+    text = (TASKS / "paper_5_1.toml").read_text()
+    cb3 = load_task(TASKS / "paper_5_1.toml", profile="ur5-cb3")
+    served = parse_served_task(text, cb3.digest(), "ur5-cb3")
+    assert served.digest() == cb3.digest() and served.sim == cb3.sim
+    with pytest.raises(TaskError, match=f"task fetched for {cb3.digest()[:12]} has digest "
+                                        f"{load_task(TASKS / 'paper_5_1.toml').digest()[:12]}"):
+        parse_served_task(text, cb3.digest(), None)  # the same file, served without the profile

@@ -84,6 +84,11 @@ class BusConfig:
             raise UsageError(f"max_attempts is {self.max_attempts}, expected >= 1")
         self.dispatch()  # validates the rest
 
+    @property
+    def checks(self) -> bool:
+        """Whether any result is checked (then the learner runs a checker process)."""
+        return self.verify_first > 0 or self.verify_rate > 0
+
     def dispatch(self, seed: int = 0) -> DispatchConfig:
         return DispatchConfig(rollout_timeout=self.rollout_timeout, max_attempts=self.max_attempts,
                               verify_first=self.verify_first, verify_rate=self.verify_rate,
@@ -130,7 +135,7 @@ class BusEvaluator:
         # thread here they held the GIL and starved the dispatch), started now so that it
         # is ready by the time the first results come back.
         self._checker = ReferenceChecker(task, self.inbox)
-        if config.verify_first > 0 or config.verify_rate > 0:
+        if config.checks:
             self._checker.start()
         # Workers alive now. Asked before the liveliness subscriber is declared: once it
         # is, zenoh 1.10 answers this session's liveliness queries with nothing.
@@ -216,10 +221,7 @@ class BusEvaluator:
         """Wait until the learner can check results (its checker process has its simulator
         built): True at once when trust checks are off. A run never needs this (its first
         checks wait for the checker); a benchmark calls it, as it warms its pools."""
-        cfg = self.config
-        if cfg.verify_first == 0 and cfg.verify_rate == 0:
-            return True
-        return self._checker.wait_ready(timeout)
+        return not self.config.checks or self._checker.wait_ready(timeout)
 
     def close(self) -> None:
         self._stop.set()
@@ -291,7 +293,7 @@ class BusEvaluator:
                                     self._keep[action.index])
             elif isinstance(action, Quarantine):
                 log.error("worker %s quarantined for run %s: its result for roll-out %d/%d does not match "
-                          "the in-process roll-out (fingerprints %s, expected %s); its results are discarded "
+                          "the learner's own roll-out (fingerprints %s, expected %s); its results are discarded "
                           "and rolled out again", action.worker, self.run_id, action.evidence["batch"],
                           action.evidence["index"], action.evidence["worker_fingerprint"][:12],
                           action.evidence["reference_fingerprint"][:12])

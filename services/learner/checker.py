@@ -26,7 +26,7 @@ from typing import Any
 
 import skillbus  # noqa: F401  (pins the floating point before numpy loads, in the child too)
 from skillbus.rollout import rollout, simulator
-from skillbus.task import Task, parse_task
+from skillbus.task import Task, TaskError, parse_served_task
 
 __all__ = ["CHECKER_NICE", "ReferenceChecker"]
 
@@ -47,9 +47,10 @@ def _child(conn, source: str, profile: str | None, digest: str, nice: int = 0) -
             os.nice(nice)
         except OSError:  # not allowed here: it runs at the learner's priority
             pass
-    task = parse_task(source, origin=f"task {digest[:12]}", profile=profile)
-    if task.digest() != digest:  # cannot happen unless parsing differs between processes
-        conn.send(("check_failed", "-", f"the checker parsed task {digest[:12]} as {task.digest()[:12]}"))
+    try:
+        task = parse_served_task(source, digest, profile)
+    except TaskError as exc:  # cannot happen unless parsing differs between processes
+        conn.send(("check_failed", "-", f"the learner's checker: {exc}"))
         return
     simulator(task.sim)  # built now (about 0.6 s), not when the first check is waited for
     conn.send(("ready", "", None))

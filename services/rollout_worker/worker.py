@@ -41,7 +41,7 @@ from skillbus.fpenv import describe as describe_float
 from skillbus.messages import LIMITS, Credit, Job, MessageError, Result, TaskBlob, decode, encode
 from skillbus.ready import ReadyFile, add_ready_file_arg
 from skillbus.rollout import rollout, to_message
-from skillbus.task import Task, TaskError, parse_task
+from skillbus.task import Task, TaskError, parse_served_task
 from skillbus.transport import (
     LARGE_MESSAGE_BYTES,
     TransportConfig,
@@ -284,9 +284,7 @@ class _Worker:
                     log.error("bad task reply for %s: %s", digest[:12], exc)
         if blob is None:
             raise TaskError(f"unknown task {digest[:12]}: no learner answered {keys.task(digest)}")
-        task = parse_task(blob.source, origin=f"task {digest[:12]}", profile=blob.profile)
-        if task.digest() != digest:
-            raise TaskError(f"task fetched for {digest[:12]} has digest {task.digest()[:12]}")
+        task = parse_served_task(blob.source, digest, blob.profile)
         steps = task.n_steps * task.sim.physics_substeps
         if task.n_steps > LIMITS.max_steps or steps > 4 * LIMITS.max_steps:
             raise TaskError(f"task {task.name} has {task.n_steps} control steps ({steps} physics steps), more than "

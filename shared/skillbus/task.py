@@ -226,6 +226,16 @@ def load_task(path: str | Path, profile: str | None = None) -> Task:
     return parse_task(text, origin=str(path), profile=profile)
 
 
+def parse_served_task(text: str, digest: str, profile: str | None = None) -> Task:
+    """The task a learner serves under ``digest`` (its source and ``--profile``, as in a
+    TaskBlob), parsed and checked against the digest: a worker and the learner's checker
+    roll out only the task they were asked for."""
+    task = parse_task(text, origin=f"task {digest[:12]}", profile=profile)
+    if task.digest() != digest:
+        raise TaskError(f"task fetched for {digest[:12]} has digest {task.digest()[:12]}")
+    return task
+
+
 def parse_task(text: str, origin: str = "<task>", profile: str | None = None) -> Task:
     """Validate the TOML text of a task; errors name ``origin`` and the field.
 
