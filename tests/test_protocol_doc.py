@@ -555,3 +555,424 @@ def test_string_rule_is_json_dumps():
     chars = "".join(chr(c) for c in range(0x10000) if not 0xD800 <= c <= 0xDFFF)
     chars += "\U0001F600\U00010000\U0010FFFF"
     assert format_string(chars) == json.dumps(chars)
+
+
+# ------------------------------------------- claims about the services (issue 20, item 5)
+SECURITY = ROOT / "docs" / "security.md"
+
+
+def table_rows(heading_start: str, table: int = 0, path: Path = DOC) -> list[list[str]]:
+    """The body rows of a table under a heading: each row its cells, stripped."""
+    lines = path.read_text().splitlines()
+    starts = [i for i, line in enumerate(lines) if line.startswith("#") and line.strip().startswith(heading_start)]
+    assert len(starts) == 1, f"expected one heading {heading_start!r} in {path.name}, found {len(starts)}"
+    tables: list[list[list[str]]] = []
+    in_fence, in_table = False, False
+    for line in lines[starts[0] + 1 :]:
+        if line.startswith("```"):
+            in_fence = not in_fence
+        if in_fence:
+            continue
+        if line.startswith("#"):
+            break
+        if line.startswith("|"):
+            cells = [c.strip() for c in line.strip().strip("|").split("|")]
+            if not in_table:
+                tables.append([])
+                in_table = True
+            elif not set("".join(cells)) <= set("-: "):
+                tables[-1].append(cells)
+        else:
+            in_table = False
+    assert len(tables) > table, f"no table {table} under {heading_start!r}"
+    return tables[table]
+
+
+def section_text(heading_start: str) -> str:
+    """The text from a heading to the next heading of the same or a higher level."""
+    lines = doc_lines()
+    (start,) = [i for i, line in enumerate(lines) if line.startswith("#") and line.strip().startswith(heading_start)]
+    level = len(lines[start]) - len(lines[start].lstrip("#"))
+    end = next((j for j in range(start + 1, len(lines))
+                if lines[j].startswith("#") and len(lines[j]) - len(lines[j].lstrip("#")) <= level
+                and not lines[j].startswith("#" * (level + 1))), len(lines))
+    return " ".join("".join(lines[start:end]).split())  # white space folded: sentences across lines
+
+
+def row(rows: list[list[str]], first: str) -> list[str]:
+    (found,) = [r for r in rows if r[0] == first]
+    return found
+
+
+(EXAMPLE_TASK_BLOCK,) = blocks("toml", "example-task")
+EXAMPLE_TASK = parse_task(EXAMPLE_TASK_BLOCK.text)
+(EXAMPLE_JOB,) = [json.loads(b.text) for b in MESSAGE_BLOCKS if json.loads(b.text)["type"] == "job"]
+EXAMPLE_WEIGHTS = np.array(EXAMPLE_JOB["weights"]["data"])
+
+
+@pytest.fixture(scope="module")
+def session():
+    """A real Zenoh session on its own (a peer with no router, no scouting): its gets and
+    puts reach its own queryables and subscribers only."""
+    from skillbus.transport import TransportConfig, open_session
+
+    s = open_session(TransportConfig(mode="peer", connect=(), listen=("tcp/127.0.0.1:0",)))
+    yield s
+    s.close()
+
+
+def lone_worker(session, **changes):
+    import threading
+
+    from skillbus.transport import TransportConfig
+    from skillbus_worker.worker import WorkerConfig, _Worker
+
+    cfg = WorkerConfig(transport=TransportConfig(mode="peer", connect=()), **changes)
+    w = _Worker(cfg, "doc-1-000000", threading.Event())
+    w.session = session
+    return w
+
+
+def results_of(session, run_id: str):
+    """A subscriber on run_id's result key and the queue of the payloads it receives."""
+    import queue
+
+    from skillbus.transport import keys
+
+    inbox: queue.Queue = queue.Queue()
+    sub = session.declare_subscriber(keys.result(run_id), lambda s: inbox.put_nowait(s.payload.to_bytes()))
+    return sub, inbox
+
+
+# 1. A wrong-shape ok result is rejected, not an error result; its deadline re-sends it.
+def test_wrong_shape_ok_result_is_rejected_not_an_error_result(session):
+    import time
+
+    from skillbus.messages import Result, Status
+    from skillbus_learner.bus import BusConfig, BusEvaluator
+
+    text = section_text("### What a mismatch does")
+    assert ("an `ok` result whose `per_step` or `via_point_error` does not have the task's shape, or without the "
+            "`execution` its job asked for | logged, counted in `rejected`; ignored: it is **not** an error result"
+            ) in text
+    assert "handled as an error result" not in DOC.read_text()
+    task = EXAMPLE_TASK
+    ev = BusEvaluator(session, "docwrongshape", task, BusConfig(verify_first=0, verify_rate=0),
+                      Status.initial("docwrongshape", task.name))
+    try:
+        now = time.monotonic()
+        ev._apply(ev.dispatcher.on_alive("w1", now))
+        ev.batch += 1
+        ev._weights, ev._keep = EXAMPLE_WEIGHTS[None, :], [False]
+        ev._apply(ev.dispatcher.start_batch(ev.batch, 1, now))
+        wrong = Result(run_id="docwrongshape", batch=ev.batch, index=0, attempt=0, worker_id="w1", ok=True,
+                       per_step=np.zeros(task.n_steps + 1), parts={"smoothness": 0.0},
+                       via_point_error=np.zeros((1, 6)))
+        ev._handle(("result", "skillbus/result/docwrongshape", encode(wrong)))
+        assert (ev.rejected, ev.redispatched, ev.dispatcher.done) == (1, 0, False)
+        ev._apply(ev.dispatcher.on_tick(now + BusConfig().rollout_timeout + 1.0))  # its deadline
+        assert ev.redispatched == 1
+    finally:
+        ev.close()
+
+
+# 2. An unserved digest fails at once; the timeout applies only to a silent queryable.
+def test_unserved_task_digest_fails_at_once(session):
+    import time
+
+    from skillbus.task import TaskError
+    from skillbus.transport import keys
+
+    text = section_text("## 5. The task fetch")
+    assert "**at once** when no queryable on the bus matches" in text
+    assert "within the 5 s" not in DOC.read_text()
+    w = lone_worker(session)
+    assert f"at most {w.cfg.task_timeout:g} s (`WorkerConfig.task_timeout`" in section_text("## 1. Transport")
+    started = time.perf_counter()
+    with pytest.raises(TaskError, match=r"^unknown task abababababab: no learner answered skillbus/task/(ab){32}$"):
+        w._task("ab" * 32)
+    assert time.perf_counter() - started < min(2.0, w.cfg.task_timeout / 2)
+    # A queryable that matches but never answers: then the timeout runs out.
+    quiet = lone_worker(session, task_timeout=0.5)
+    queryable = session.declare_queryable(keys.task("cd" * 32))  # a channel nobody reads
+    try:
+        started = time.perf_counter()
+        with pytest.raises(TaskError, match="no learner answered"):
+            quiet._task("cd" * 32)
+        assert time.perf_counter() - started >= 0.4
+    finally:
+        queryable.undeclare()
+
+
+# 3. Map keys: str or bin parse; a bin key is never a field name.
+def test_map_keys_are_as_section_2_says():
+    keys_text = section_text("### Map keys")
+    assert "str or bin" in section_text("## 6. Validation")
+    assert "(an int, a bin) is refused" not in DOC.read_text()
+
+    def error(obj) -> str:
+        with pytest.raises(MessageError) as exc:
+            decode(msgpack.packb(obj, use_bin_type=True))
+        return str(exc.value)
+
+    credit = {"v": 1, "type": "credit", "worker_id": "w1", "slots": 2}
+    shown = [error({**credit, 1: 1}), error({**credit, b"x": 1}),
+             error({b"v": 1, **{k: v for k, v in credit.items() if k != "v"}})]
+    for message in shown:  # the errors section 2 quotes are the decoder's
+        assert f"`{message}`" in keys_text, message
+    assert error({"v": 1, "type": "credit", b"worker_id": "w1", "slots": 2}).startswith("unknown field b'worker_id'")
+    ok = json.loads(next(b.text for b in MESSAGE_BLOCKS if '"stop"' in b.text))
+    kept = json.loads(next(b.text for b in MESSAGE_BLOCKS if '"q_commanded"' in b.text))
+    for example, refused in ((ok, lambda m: m["per_step"].update({b"dtype": "<f8"})),
+                             (ok, lambda m: m["parts"].update({b"x": 1.0})),
+                             (kept, lambda m: m["execution"].update({b"t": m["execution"]["t"]}))):
+        bad = to_wire_object(example)
+        refused(bad)
+        error(bad)
+    wire = to_wire_object(ok)
+    wire["stop"][b"reason"] = "self-collision"  # ignored: the str key is the one read
+    assert decode(msgpack.packb(wire, use_bin_type=True)).stop.reason == ok["stop"]["reason"]
+    upload = json.loads(next(b.text for b in MESSAGE_BLOCKS if json.loads(b.text)["type"] == "demo_upload"))
+    wire = to_wire_object(upload)
+    wire["demos"][0][b"fmt"] = "npz"
+    assert decode(msgpack.packb(wire, use_bin_type=True)).demos[0].fmt == upload["demos"][0]["fmt"]
+
+
+# 4. The session settings a client needs are the ones the services use.
+def test_session_settings_are_the_services():
+    from skillbus.transport import BUS_MAX_MESSAGE_BYTES, TransportConfig, zenoh_config
+
+    rows = table_rows("### Sessions")
+    conf = zenoh_config(TransportConfig())
+    checked = set()
+    for cells in rows:
+        names = re.findall(r"`([^`]+)`", cells[0])
+        m = re.fullmatch(r"`([^`]+)`", cells[1])
+        if len(names) != 1 or m is None:
+            continue
+        key = names[0]
+        assert json.loads(conf.get_json(key)) == json.loads(m.group(1)), key
+        checked.add(key)
+    assert checked == {"mode", "connect/endpoints", "scouting/multicast/enabled", "transport/link/rx/max_message_size"}
+    assert json.loads(row(rows, "`transport/link/rx/max_message_size`")[1].strip("`")) == BUS_MAX_MESSAGE_BYTES
+    assert BUS_MAX_MESSAGE_BYTES == 17 * 1024 * 1024 > messages.LIMITS.max_message_bytes == 16 * 1024 * 1024
+    timed = zenoh_config(TransportConfig(connect_timeout=2.5))
+    assert json.loads(timed.get_json("connect/timeout_ms")) == 2500
+    assert json.loads(timed.get_json("connect/exit_on_failure")) is True
+    assert json.loads(zenoh_config(TransportConfig(connect_timeout=-1)).get_json("connect/timeout_ms")) == -1
+    # The deploy files agree: the router's limit, and clients without multicast scouting.
+    import zenoh
+
+    deploy = ROOT / "deploy" / "zenoh"
+    router = zenoh.Config.from_file(str(deploy / "router.json5"))
+    assert json.loads(router.get_json("transport/link/rx/max_message_size")) == BUS_MAX_MESSAGE_BYTES
+    for path in sorted(deploy.glob("client-*.json5")):
+        client = zenoh.Config.from_file(str(path))
+        assert json.loads(client.get_json("mode")) == "client", path.name
+        assert json.loads(client.get_json("scouting/multicast/enabled")) is False, path.name
+
+
+# 5 and 8. Control steps and the ProMP basis: the table and the reference against the library.
+def reference_code() -> dict:
+    (block,) = blocks("python", "promp-basis")
+    namespace: dict = {}
+    exec(compile(block.text, "docs/protocol.md (promp-basis)", "exec"), namespace)
+    return namespace
+
+
+def task_with(duration: float, control_rate: float):
+    text = edit(EXAMPLE_TASK_BLOCK.text, "duration = 0.016", f"duration = {duration!r}")
+    return parse_task(text + f"\n[sim]\ncontrol_rate = {control_rate!r}\n")
+
+
+def test_control_steps_table_is_the_library_rule():
+    ref = reference_code()
+    rows = table_rows("### Weights, the ProMP basis and control steps")
+    assert len(rows) >= 5
+    products = set()
+    for duration, rate, product, n, times in rows:
+        d, r = float(duration), float(rate)
+        assert d * r == float(product), (duration, rate)
+        task = task_with(d, r)
+        assert task.n_steps == int(n) == ref["n_steps"](d, r), (duration, rate)
+        grid = task.time_grid()
+        np.testing.assert_array_equal(grid, np.arange(task.n_steps) * (1.0 / r))  # t_i = i * (1 / rate)
+        shown = [float(x) for x in times.replace("...,", "").split(",")]
+        if "..." in times:  # the first steps and the last
+            np.testing.assert_allclose(np.r_[grid[: len(shown) - 1], grid[-1]], shown, rtol=1e-12)
+        else:
+            np.testing.assert_allclose(grid, shown, rtol=1e-12)
+        products.add(d * r % 1.0)
+    assert 0.5 in products, "the table shows a tie"
+    # A via-point past the last step: the task validates, its roll-outs cannot be costed.
+    from skillbus.costs import via_point_steps
+
+    late = parse_task(edit(edit(EXAMPLE_TASK_BLOCK.text, "duration = 0.016", "duration = 0.02"),
+                           "time = 0.008", "time = 0.02"))
+    with pytest.raises(ValueError) as exc:
+        via_point_steps([v.time for v in late.via_points], late.sim.control_rate, late.n_steps)
+    assert f"(`{exc.value}`)" in section_text("### Weights, the ProMP basis and control steps")
+    text = section_text("### Weights, the ProMP basis and control steps")
+    assert "n_steps = int(round(skill.duration * sim.control_rate)) + 1" in text
+    assert "1.5 and 2.5 both become 2, 4.5 becomes 4" in text
+    assert [round(x) for x in (1.5, 2.5, 4.5)] == [2, 2, 4]
+    from skillbus.task import MAX_CONTROL_STEPS
+
+    assert f"exceeds {MAX_CONTROL_STEPS:,} does not validate" in text
+
+
+def test_promp_basis_is_the_library_basis():
+    from skillbus.promp import BASIS_OVERLAP, BasisFunctions, basis_width
+    from skillbus.rollout import commanded_trajectory
+
+    text = section_text("### Weights, the ProMP basis and control steps")
+    assert f"`promp.BASIS_OVERLAP` = {BASIS_OVERLAP:g}" in text
+    for n in (2, 31):
+        assert f"{basis_width(n):.9g} for N = {n}" in text, n
+    np.testing.assert_array_equal(BasisFunctions(5, 1.0).centers, [b / 4 for b in range(5)])
+    commanded = reference_code()["commanded"]
+    rng = np.random.default_rng(20)
+    paper = load_task(ROOT / "tasks" / "paper_5_1.toml")
+    cases = [(EXAMPLE_TASK, EXAMPLE_WEIGHTS), (paper, rng.normal(0.0, 1.0, paper.n_weights)),
+             (task_with(0.02, 125.0), rng.normal(0.0, 1.0, EXAMPLE_TASK.n_weights))]
+    for task, weights in cases:
+        mine = commanded(list(weights), task.promp.n_basis, task.skill.duration, task.sim.control_rate)
+        for name, ref, lib in zip(("q", "qd", "qdd"), mine, commanded_trajectory(task, weights)):
+            ref = np.array(ref)
+            assert ref.shape == lib.shape == (task.n_steps, 6), name
+            np.testing.assert_allclose(ref, lib, rtol=1e-9, atol=1e-9 * max(1.0, np.abs(lib).max()), err_msg=name)
+    # Equal weights hold a joint, with zero velocity.
+    held = np.repeat(np.array(paper.skill.start), paper.promp.n_basis)
+    q, qd, _ = commanded_trajectory(paper, held)
+    np.testing.assert_allclose(q, np.broadcast_to(paper.skill.start, q.shape), atol=1e-12)
+    np.testing.assert_allclose(qd, 0.0, atol=1e-9)
+    # The example execution's commanded positions are those of the example job's weights.
+    (shown,) = [json.loads(b.text)["execution"]["q_commanded"] for b in MESSAGE_BLOCKS
+                if json.loads(b.text)["type"] == "result" and json.loads(b.text).get("execution")]
+    q = np.array(commanded(list(EXAMPLE_WEIGHTS), 2, EXAMPLE_TASK.skill.duration, EXAMPLE_TASK.sim.control_rate)[0])
+    np.testing.assert_allclose(np.array(shown["data"]).reshape(shown["shape"]), q, atol=1e-6)
+
+
+# 6. A job id is never re-used: the worker replays its stored answer whatever the weights.
+def test_a_reused_job_id_replays_the_old_answer(session):
+    from skillbus.messages import Job, Result, TaskBlob
+    from skillbus.transport import keys
+    from skillbus_worker.worker import ANSWER_BYTES, ANSWERED_JOBS
+
+    text = section_text("### `job` (")
+    assert f"last {ANSWERED_JOBS} job ids (only answers of at most {ANSWER_BYTES // 1024} KiB" in text
+    assert "**never re-using a job id**" in text
+    assert f"last {ANSWERED_JOBS} answers of at most {ANSWER_BYTES // 1024} KiB" in section_text("## 7. Dispatch")
+    task = EXAMPLE_TASK
+    blob = encode(TaskBlob(task.digest(), task.source, None))
+    served = session.declare_queryable(keys.task(task.digest()), lambda q: q.reply(keys.task(task.digest()), blob))
+    sub, inbox = results_of(session, "docjobids")
+    try:
+        w = lone_worker(session)
+        other = EXAMPLE_WEIGHTS + 0.05
+        for attempt, weights in ((0, EXAMPLE_WEIGHTS), (0, other), (1, other)):
+            w._handle(encode(Job("docjobids", 7, 0, attempt, task.digest(), weights, False)))
+        first, again, new = (inbox.get(timeout=30) for _ in range(3))
+        assert again == first  # the old answer, bytes for bytes, for other weights
+        assert decode(again, Result).attempt == 0
+        assert not np.array_equal(decode(new, Result).per_step, decode(first, Result).per_step)
+        assert w.duplicates == 1
+    finally:
+        sub.undeclare()
+        served.undeclare()
+
+
+# 9. How many jobs a worker queues: the same in section 8 and in docs/security.md.
+def test_queued_jobs_limit_is_the_workers(session):
+    from skillbus.dispatch import DispatchConfig
+    from skillbus.errors import UsageError
+    from skillbus.messages import Job, Result
+    from skillbus_worker.worker import MAX_BACKLOG, WorkerConfig
+
+    limits = " ".join(row(table_rows("## 8. Limits"), "queued jobs")[1].split())
+    security = " ".join(row(table_rows("## Limits a service enforces", path=SECURITY), "jobs waiting at a worker")[1]
+                        .split())
+    for where in (limits, security):
+        assert f"while more than {MAX_BACKLOG} others wait behind it" in where, where
+        assert f"min({DispatchConfig().max_window}, slots + ceil(rtt / rollout))" in where, where
+    assert "beyond its credit" not in SECURITY.read_text()
+    assert "(`--slots`, 1 to 16, default 2)" in limits
+    assert WorkerConfig(transport=lone_worker(session).cfg.transport).slots == 2
+    for slots, fine in ((1, True), (16, True), (0, False), (17, False)):
+        if fine:
+            WorkerConfig(transport=lone_worker(session).cfg.transport, slots=slots)
+        else:
+            with pytest.raises(UsageError):
+                WorkerConfig(transport=lone_worker(session).cfg.transport, slots=slots)
+    # The job taken while more than MAX_BACKLOG others wait is the one refused (no roll-out).
+    sub, inbox = results_of(session, "docbacklog")
+    try:
+        job = encode(Job("docbacklog", 1, 0, 0, "ef" * 32, EXAMPLE_WEIGHTS, False))
+        lone_worker(session)._handle(job, backlog=MAX_BACKLOG + 1)
+        refused = decode(inbox.get(timeout=10), Result)
+        assert not refused.ok
+        assert refused.error == f"worker overloaded: {MAX_BACKLOG + 1} jobs waiting, more than {MAX_BACKLOG}"
+        lone_worker(session)._handle(job, backlog=MAX_BACKLOG)  # not refused: fails on its unknown task
+        assert decode(inbox.get(timeout=10), Result).error.startswith("unknown task efefefefefef")
+    finally:
+        sub.undeclare()
+
+
+# 7. Floating-point pinning, and its dependence on import order.
+def run_python(code: str, **env: str) -> dict:
+    import os
+    import subprocess
+    import sys
+
+    clean = {k: v for k, v in os.environ.items()
+             if k not in ("OPENBLAS_CORETYPE", "NPY_DISABLE_CPU_FEATURES", "OPENBLAS_NUM_THREADS",
+                          "SKILLBUS_NATIVE_FLOAT")}
+    out = subprocess.run([sys.executable, "-c", code], env={**clean, **env}, capture_output=True, text=True,
+                         timeout=120, check=True)
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+REPORT = ("import json, os; from skillbus.fpenv import describe; print(json.dumps({'pinned': describe()['pinned'], "
+          "**{k: os.environ.get(k) for k in ('OPENBLAS_CORETYPE', 'NPY_DISABLE_CPU_FEATURES', "
+          "'OPENBLAS_NUM_THREADS')}}))")
+
+
+def test_floating_point_pinning_is_documented():
+    import platform
+
+    from skillbus import fpenv
+
+    rows = table_rows("### Floating point")
+    pinned = {cells[0].strip("`"): cells[1].split("`")[1] for cells in rows}
+    assert pinned == {"OPENBLAS_CORETYPE": fpenv.BLAS_CORE, "NPY_DISABLE_CPU_FEATURES": fpenv.NUMPY_DISABLED,
+                      "OPENBLAS_NUM_THREADS": "1"}
+    text = section_text("### Floating point")
+    assert "`SKILLBUS_NATIVE_FLOAT=1`" in text and "**numpy was imported before skillbus**" in text
+    assert any(line.strip() == "#### Numeric class" for line in doc_lines())
+    native = run_python("import skillbus; " + REPORT, SKILLBUS_NATIVE_FLOAT="1")
+    assert native == {"pinned": False, "OPENBLAS_CORETYPE": None, "NPY_DISABLE_CPU_FEATURES": None,
+                      "OPENBLAS_NUM_THREADS": None}
+    late = run_python("import numpy, skillbus; " + REPORT)
+    assert late["pinned"] is False  # numpy chose its kernels before skillbus could pin them
+    if platform.machine().lower() not in ("x86_64", "amd64") or not {"avx2", "fma"} <= fpenv._cpu_flags():
+        pytest.skip("this machine is not x86-64-v3: skillbus leaves it on its own kernels")
+    first = run_python("import skillbus, numpy; " + REPORT)
+    assert first == {"pinned": True, **pinned}
+
+
+# 10. How a run id is formed (services/learner/run.py: the base name of the run folder).
+def test_run_id_paragraph():
+    from skillbus.runs import default_run_dir
+
+    text = section_text("## 1. Transport")
+    m = re.search(r"without `--out` the folder is `runs/<task name>_<algorithm>_s<seed>_<UTC time ([^>]+)>`", text)
+    assert m, "the run id paragraph of section 1 names the default folder"
+    name = default_run_dir(ROOT / "runs", "paper_5_1", "bayes-pi2", 0).name
+    prefix, stamp = name[: len("paper_5_1_bayes-pi2_s0_")], name[len("paper_5_1_bayes-pi2_s0_"):]
+    assert prefix == "paper_5_1_bayes-pi2_s0_"
+    import datetime as dt
+
+    dt.datetime.strptime(stamp, m.group(1))
+    example = re.search(r"e\.g\. `(paper_5_1_bayes-pi2_s0_[0-9-]+)`", text).group(1)
+    dt.datetime.strptime(example[len(prefix):], m.group(1))
+    assert re.fullmatch(messages._ID, example)
