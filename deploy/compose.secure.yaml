@@ -2,9 +2,18 @@
 # override of deploy/compose.yaml (docs/deploy.md, docs/security.md).
 #
 #   deploy/make-secrets.sh             # once: deploy/secrets/ (passwords, CA, router certificate)
-#   mkdir -p runs data
+#   deploy/compose.sh --secure up -d --scale worker=4 router worker
+#   deploy/compose.sh --secure run --rm learner      # the learner of this file: its identity, tls/
+#   deploy/compose.sh --secure down
+#
+# or with compose itself (v2 `docker compose`, or v1 `docker-compose`), as you, not root:
 #   export SKILLBUS_UID=$(id -u) SKILLBUS_GID=$(id -g)
-#   docker compose -f deploy/compose.yaml -f deploy/compose.secure.yaml up --scale worker=4 --exit-code-from learner
+#   docker-compose -f deploy/compose.yaml -f deploy/compose.secure.yaml up -d --scale worker=4 router worker
+#   docker-compose -f deploy/compose.yaml -f deploy/compose.secure.yaml run --rm learner
+# `run --rm learner` with no command runs this file's learner command (its --config and
+# tls/ endpoint, SKILLBUS_TASK, SKILLBUS_LEARN_ARGS); a command given after `learner`
+# replaces it and must name --config deploy/secrets/client-learner.json5 and
+# --connect tls/router:7447 itself.
 #
 # The router is deploy/zenoh/router-acl.json5 (every identity may do its part of the
 # protocol and nothing else) listening on TLS only; learner, workers and recorder join as
@@ -12,7 +21,7 @@
 # container starts, never built into an image, and each service gets only its own: the
 # router the password file and its key, each client its identity's config and the CA
 # certificate. With this file, and only with it, publish the router to other machines:
-#   SKILLBUS_BIND=0.0.0.0 docker compose ... up
+#   SKILLBUS_BIND=0.0.0.0 deploy/compose.sh --secure up -d ...
 # and join from there with deploy/secrets/client-worker.json5 and certs/ca-cert.pem copied
 # into a checkout (ROUTER_NAMES="thishost.example.org" deploy/make-secrets.sh puts the
 # host's name into the router's certificate):
@@ -21,7 +30,8 @@
 #
 # SKILLBUS_SECRETS: the folder of make-secrets.sh (default deploy/secrets). The files are
 # bind-mounted as they are on the host, readable only by their owner: run the services as
-# that user (SKILLBUS_UID, SKILLBUS_GID).
+# that user (SKILLBUS_UID, SKILLBUS_GID). As root: make them, then hand them to the
+# services' uid (chown -R 1000:1000 deploy/secrets; deploy/compose.sh --secure does that).
 
 services:
   router:
