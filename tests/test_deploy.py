@@ -188,6 +188,50 @@ def test_dockerfile_layers_user_and_targets():
     assert "pip install --no-deps -r /tmp/requirements.txt" in text
 
 
+def dockerfile_stages() -> dict[str, list[str]]:
+    """Stage name -> its lines (comments dropped, continuation lines joined)."""
+    text = re.sub(r"\\\n", " ", (DEPLOY / "Dockerfile").read_text())
+    stages: dict[str, list[str]] = {}
+    current = None
+    for line in text.splitlines():
+        if line.startswith("#") or not line.strip():
+            continue
+        if line.startswith("FROM "):
+            current = line.split()[-1]
+            stages[current] = []
+        if current is not None:
+            stages[current].append(line)
+    return stages
+
+
+def test_build_ca_is_build_only():
+    """A CA given for the build (a proxy re-signing TLS) reaches the builder stage's pip
+    step and leaves with it: no final image holds or trusts it."""
+    stages = dockerfile_stages()
+    for name, lines in stages.items():
+        uses = [line for line in lines if "EXTRA_CA" in line]
+        if name == "deps":
+            (run,) = [line for line in lines if line.startswith("RUN") and "EXTRA_CA" in line]
+            assert "PIP_CERT=/tmp/build-ca.pem" in run and "rm -f /tmp/build-ca.pem" in run  # the same layer
+            assert "update-ca-certificates" not in run
+            assert any(line.startswith("ARG EXTRA_CA") for line in lines)
+        else:
+            assert not uses, f"stage {name} sees EXTRA_CA"
+    for name in ("worker", "full"):
+        for line in stages[name]:
+            assert "update-ca-certificates" not in line and "ca-certificates" not in line, name
+            if "pip install" in line:  # offline: skillbus itself, without its dependencies
+                assert "--no-deps" in line and " -r " not in line, f"{name}: {line}"
+            assert not (line.startswith("COPY --from=") and line.split()[1] not in ("--from=worker-deps",)), line
+    base = (DEPLOY / "base-image.sh").read_text()
+    assert "update-ca-certificates" not in base and "PIP_CERT" not in base  # the base is in every final image
+    # The labels deploy/compose.sh finds the builder's untagged images by.
+    assert "LABEL skillbus.build-stage=packages" in stages["worker-deps"]
+    assert "LABEL skillbus.image=worker" in stages["worker"]
+    assert "LABEL skillbus.image=full" in stages["full"]
+    assert not any(line.startswith("LABEL") for line in stages["base"] + stages["deps"])
+
+
 def dockerignore_excludes(path: str, patterns: list[str]) -> bool:
     """Whether Docker leaves ``path`` out of the build context: the last pattern that
     matches it or one of its parent folders decides ('!' re-includes)."""
@@ -261,7 +305,7 @@ def compose_files():
     return base, secure
 
 
-def test_compose_starts_in_any_order_and_ends_with_the_learner():
+def test_compose_starts_in_any_order_without_capabilities():
     base, _ = compose_files()
     assert "name" not in base, "a top-level name: breaks docker-compose 1.29"
     services = base["services"]
@@ -292,8 +336,52 @@ def test_compose_starts_in_any_order_and_ends_with_the_learner():
         assert service["image"] == ("skillbus:latest" if name in ("learner", "recorder") else "skillbus-worker:latest")
         assert service["build"]["target"] == ("full" if name in ("learner", "recorder") else "worker")
         parse_skillbus(argv_of(service["command"]))
-    # The documented command ends with the learner.
-    assert "--exit-code-from learner" in (DEPLOY / "compose.yaml").read_text()
+        # None needs a capability: no port below 1024, no file of another user.
+        assert service["cap_drop"] == ["ALL"], f"{name} keeps Docker's default capabilities"
+        assert "no-new-privileges:true" in service["security_opt"], name
+        # One variable chooses the base image (and the build CA) for every build.
+        args = service["build"]["args"]
+        assert args["BASE_IMAGE"] == "${SKILLBUS_BASE_IMAGE:-python:3.11-slim}", name
+        assert args["EXTRA_CA"] == "${SKILLBUS_EXTRA_CA:-}", name
+        assert service["build"]["network"] == "${SKILLBUS_BUILD_NETWORK:-default}", name
+
+
+def documented_commands() -> dict[str, list[str]]:
+    """The commands a reader copies: the code blocks of docs/deploy.md, the comment lines
+    of the compose files that show commands, and the scripts' own lines."""
+    out: dict[str, list[str]] = {}
+    doc = (ROOT / "docs" / "deploy.md").read_text().splitlines()
+    out["docs/deploy.md"] = [line.strip() for line in doc if line.startswith("    ") and not line.lstrip().startswith("#")]
+    for name in ("compose.yaml", "compose.secure.yaml"):
+        out[f"deploy/{name}"] = [line.lstrip("# ").strip() for line in (DEPLOY / name).read_text().splitlines()
+                                 if line.startswith("#   ")]
+    for name in ("test-compose.sh", "compose.sh"):
+        out[f"deploy/{name}"] = [line.strip() for line in (DEPLOY / name).read_text().splitlines()
+                                 if line.strip() and not line.lstrip().startswith("#")]
+    return out
+
+
+def test_documented_runs_survive_a_lost_worker():
+    """`up --exit-code-from learner` (or --abort-on-container-exit) stops the project when
+    any container exits, a killed worker included: the documented way is `up -d` for the
+    router and workers and `run --rm learner` for the run, on compose v1 and v2 alike."""
+    for where, lines in documented_commands().items():
+        for line in lines:
+            assert "--exit-code-from" not in line and "--abort-on-container-exit" not in line, f"{where}: {line}"
+    docs = documented_commands()["docs/deploy.md"]
+    for secure in ("", "--secure "):
+        assert f"deploy/compose.sh {secure}run --rm learner" in docs
+        assert any(line.startswith(f"deploy/compose.sh {secure}up -d") and line.endswith("router worker")
+                   for line in docs), secure
+    for compose in ("docker compose -f deploy/compose.yaml", "docker compose -f deploy/compose.yaml -f deploy/compose.secure.yaml"):
+        assert f"{compose} run --rm learner" in docs
+    text = (ROOT / "docs" / "deploy.md").read_text()
+    assert "unknown shorthand flag: 'f' in -f" in text and "docker-compose" in text  # the hint for compose v1
+    # test-compose.sh kills a worker mid-run and compares that run's weights.
+    script = (DEPLOY / "test-compose.sh").read_text()
+    assert 'docker kill "$victim"' in script
+    assert "same_weights killed inprocess" in script
+    assert "run --rm -T learner" in script
 
 
 def test_compose_secure_override_mounts_each_identity_where_its_config_looks():
@@ -352,6 +440,109 @@ def test_compose_config_is_valid(tmp_path):
         cmd = [*compose_command(), *sum((["-f", f] for f in files), []), "--profile", "recorder", "config", "-q"]
         proc = subprocess.run(cmd, cwd=DEPLOY, env=env, capture_output=True, text=True)
         assert proc.returncode == 0, f"{shlex.join(cmd)}: {proc.stderr}"
+
+
+# ---------------------------------------------------------------- deploy/compose.sh, with stand-ins
+
+FAKE_DOCKER = """#!/bin/sh
+# `docker` as deploy/compose.sh uses it. FAKE_PLUGIN=1: it has the compose v2 plugin.
+case "$1 $2" in
+  "compose version") [ "${FAKE_PLUGIN:-0}" = 1 ] || { echo "unknown shorthand flag" >&2; exit 1; }
+                     [ "$3" = --short ] && echo 2.40.0 || echo "Docker Compose version v2.40.0"; exit 0 ;;
+  "compose "*) shift; echo "docker compose $*" >> "$FAKE_LOG"; exit 0 ;;
+  "image inspect") case " $* " in *" $FAKE_HAVE "*) exit 0 ;; *) exit 1 ;; esac ;;
+  "pull "*) exit 1 ;;
+  *) exit 0 ;;
+esac
+"""
+FAKE_COMPOSE_V1 = """#!/bin/sh
+[ "$1" = version ] && { [ "$2" = --short ] && echo 1.29.2 || echo "docker-compose version 1.29.2"; exit 0; }
+echo "docker-compose $* | uid=$SKILLBUS_UID:$SKILLBUS_GID base=${SKILLBUS_BASE_IMAGE:-} ca=${SKILLBUS_EXTRA_CA:-}" >> "$FAKE_LOG"
+"""
+
+
+def compose_sh(tmp_path, *args, plugin=False, v1=True, have="skillbus-base:bookworm", **env):
+    bin_dir = tmp_path / "bin"
+    bin_dir.mkdir(exist_ok=True)
+    (bin_dir / "docker").write_text(FAKE_DOCKER)
+    (bin_dir / "docker").chmod(0o755)
+    # Without v1: a docker-compose that is not there (it hides one in /usr/bin).
+    missing = '#!/bin/sh\necho "docker-compose: command not found" >&2; exit 127\n'
+    (bin_dir / "docker-compose").write_text(FAKE_COMPOSE_V1 if v1 else missing)
+    (bin_dir / "docker-compose").chmod(0o755)
+    log = tmp_path / "calls.log"
+    log.write_text("")
+    base_env = {k: v for k, v in os.environ.items() if not k.startswith("SKILLBUS_") and k != "COMPOSE"}
+    run_env = {**base_env, "PATH": f"{bin_dir}:/usr/bin:/bin", "FAKE_LOG": str(log), "FAKE_PLUGIN": str(int(plugin)),
+               "FAKE_HAVE": have, "SKILLBUS_RUNS": str(tmp_path / "runs"), "SKILLBUS_DATA": str(tmp_path / "data"),
+               **env}
+    proc = subprocess.run([str(DEPLOY / "compose.sh"), *args], env=run_env, capture_output=True, text=True)
+    return proc, log.read_text().splitlines()
+
+
+def test_compose_sh_finds_compose_v1_or_v2_and_says_which(tmp_path):
+    proc, calls = compose_sh(tmp_path, "run", "--rm", "learner")
+    assert proc.returncode == 0, proc.stderr
+    assert "compose.sh: using docker-compose (1.29.2)" in proc.stderr
+    (call,) = calls
+    assert call.startswith(f"docker-compose -f {DEPLOY}/compose.yaml run --rm learner |")
+    proc, calls = compose_sh(tmp_path, "--secure", "up", "-d", "router", "worker", plugin=True,
+                             SKILLBUS_SECRETS=str(tmp_path / "secrets"))
+    assert proc.returncode == 0, proc.stderr
+    assert "compose.sh: using docker compose (2.40.0)" in proc.stderr
+    assert calls == [f"docker compose -f {DEPLOY}/compose.yaml -f {DEPLOY}/compose.secure.yaml up -d router worker"]
+    # The wrong one asked for: a hint at the one that is here.
+    proc, _ = compose_sh(tmp_path, "ps", COMPOSE="docker compose")
+    assert proc.returncode == 1 and "docker-compose (v1) is here" in proc.stderr and "unknown shorthand flag" in proc.stderr
+    proc, _ = compose_sh(tmp_path, "ps", plugin=True, v1=False, COMPOSE="docker-compose")
+    assert proc.returncode == 1 and "COMPOSE='docker compose'" in proc.stderr
+    proc, _ = compose_sh(tmp_path, "ps", v1=False)
+    assert proc.returncode == 1 and "apt-get install docker-compose" in proc.stderr
+    # down: the recorder's profile too.
+    proc, calls = compose_sh(tmp_path, "down")
+    assert proc.returncode == 0, proc.stderr
+    assert calls[-1].startswith(f"docker-compose -f {DEPLOY}/compose.yaml --profile recorder down |")
+
+
+def test_compose_sh_runs_services_as_an_unprivileged_user(tmp_path):
+    secrets = tmp_path / "secrets"
+    secrets.mkdir()
+    (secrets / "credentials.txt").write_text("x")
+    (secrets / "credentials.txt").chmod(0o600)
+    proc, calls = compose_sh(tmp_path, "--secure", "run", "--rm", "learner", SKILLBUS_SECRETS=str(secrets))
+    assert proc.returncode == 0, proc.stderr
+    assert (tmp_path / "runs").is_dir() and (tmp_path / "data").is_dir()  # before Docker makes them
+    if os.getuid() == 0:
+        # As root: the images' user, and the folders and secrets handed to it.
+        assert calls[0].endswith("uid=1000:1000 base= ca=")
+        for path in (tmp_path / "runs", tmp_path / "data", secrets, secrets / "credentials.txt"):
+            assert (path.stat().st_uid, path.stat().st_gid) == (1000, 1000), path
+        assert (secrets / "credentials.txt").stat().st_mode & 0o777 == 0o600
+        assert "as root: services run as 1000:1000" in proc.stderr
+        refused, _ = compose_sh(tmp_path, "up", "-d", SKILLBUS_UID="0")
+        assert refused.returncode == 1 and "SKILLBUS_UID=0 would run every service as root" in refused.stderr
+    else:
+        assert calls[0].endswith(f"uid={os.getuid()}:{os.getgid()} base= ca=")
+        assert (tmp_path / "runs").stat().st_uid == os.getuid()
+
+
+def test_compose_sh_build_takes_one_base_image_variable(tmp_path):
+    # Only the debootstrap base is here: it is taken, and said.
+    proc, calls = compose_sh(tmp_path, "build")
+    assert proc.returncode == 0, proc.stderr
+    assert "base image: skillbus-base:bookworm" in proc.stderr
+    assert calls[0].startswith(f"docker-compose -f {DEPLOY}/compose.yaml build |")
+    assert "base=skillbus-base:bookworm" in calls[0]
+    # Given: passed as it is, and a build CA file as its PEM text.
+    ca = tmp_path / "ca.pem"
+    ca.write_text("-----BEGIN CERTIFICATE-----")
+    proc, calls = compose_sh(tmp_path, "build", have="python:3.11-slim", SKILLBUS_BASE_IMAGE="python:3.11-slim",
+                             SKILLBUS_EXTRA_CA=str(ca))
+    assert proc.returncode == 0, proc.stderr
+    assert calls[0].endswith("base=python:3.11-slim ca=-----BEGIN CERTIFICATE-----")
+    # Neither here nor pullable: the way out.
+    proc, calls = compose_sh(tmp_path, "build", have="none")
+    assert proc.returncode == 1 and "deploy/base-image.sh" in proc.stderr and not calls
 
 
 # ---------------------------------------------------------------- secrets + TLS router, for real
@@ -518,7 +709,8 @@ def test_k8s_manifests_validate_against_the_kubernetes_schemas():
 
 # ---------------------------------------------------------------- scripts, and the real thing
 
-@pytest.mark.parametrize("script", ["test-compose.sh", "make-secrets.sh", "base-image.sh", "zenoh/make-certs.sh"])
+@pytest.mark.parametrize("script", ["test-compose.sh", "compose.sh", "make-secrets.sh", "base-image.sh",
+                                    "zenoh/make-certs.sh"])
 def test_scripts_parse(script):
     assert subprocess.run(["bash", "-n", str(DEPLOY / script)]).returncode == 0
     assert os.access(DEPLOY / script, os.X_OK), f"deploy/{script} is not executable"
