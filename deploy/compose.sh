@@ -167,7 +167,18 @@ case "$1" in
   build)
     base_image
     t=$(date +%s)
-    $COMPOSE "${files[@]}" build "${@:2}"
+    buildlog=$(mktemp)
+    trap 'rm -f "$buildlog"' EXIT
+    # v1's classic builder keeps the container of a failed step unless told otherwise.
+    rm_failed=(); [ "$COMPOSE" = docker-compose ] && rm_failed=(--force-rm)
+    if ! $COMPOSE "${files[@]}" build "${rm_failed[@]}" "${@:2}" 2>&1 | tee "$buildlog"; then
+      if grep -q CERTIFICATE_VERIFY_FAILED "$buildlog"; then
+        say "pip in the build does not trust the network's TLS certificates (a proxy that re-signs TLS?):" \
+            "give its CA for the build, SKILLBUS_EXTRA_CA=/path/to/ca.pem"
+      fi
+      say "the build failed"
+      exit 1
+    fi
     say "built in $(( $(date +%s) - t )) s"
     tag_build_cache
     prune_final_stages

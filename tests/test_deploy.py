@@ -457,6 +457,7 @@ esac
 """
 FAKE_COMPOSE_V1 = """#!/bin/sh
 [ "$1" = version ] && { [ "$2" = --short ] && echo 1.29.2 || echo "docker-compose version 1.29.2"; exit 0; }
+[ "${FAKE_TLS_PROXY:-0}" = 1 ] && { echo "SSLError(... [SSL: CERTIFICATE_VERIFY_FAILED] ...)"; exit 1; }
 echo "docker-compose $* | uid=$SKILLBUS_UID:$SKILLBUS_GID base=${SKILLBUS_BASE_IMAGE:-} ca=${SKILLBUS_EXTRA_CA:-}" >> "$FAKE_LOG"
 """
 
@@ -531,7 +532,7 @@ def test_compose_sh_build_takes_one_base_image_variable(tmp_path):
     proc, calls = compose_sh(tmp_path, "build")
     assert proc.returncode == 0, proc.stderr
     assert "base image: skillbus-base:bookworm" in proc.stderr
-    assert calls[0].startswith(f"docker-compose -f {DEPLOY}/compose.yaml build |")
+    assert calls[0].startswith(f"docker-compose -f {DEPLOY}/compose.yaml build --force-rm |")
     assert "base=skillbus-base:bookworm" in calls[0]
     # Given: passed as it is, and a build CA file as its PEM text.
     ca = tmp_path / "ca.pem"
@@ -543,6 +544,9 @@ def test_compose_sh_build_takes_one_base_image_variable(tmp_path):
     # Neither here nor pullable: the way out.
     proc, calls = compose_sh(tmp_path, "build", have="none")
     assert proc.returncode == 1 and "deploy/base-image.sh" in proc.stderr and not calls
+    # Behind a proxy that re-signs TLS, without its CA: what to give.
+    proc, _ = compose_sh(tmp_path, "build", FAKE_TLS_PROXY="1")
+    assert proc.returncode == 1 and "SKILLBUS_EXTRA_CA=/path/to/ca.pem" in proc.stderr
 
 
 # ---------------------------------------------------------------- secrets + TLS router, for real
