@@ -1,6 +1,6 @@
 """The learner's checker process (skillbus_learner.checker): the trust checks' references.
 
-Real spawned processes and real roll-outs: the reference must be the learner's own
+Real child processes and real roll-outs: the reference must be the learner's own
 roll-out bit for bit, and a checker that dies must fail the run loudly, never leave a
 check unanswered (the dispatcher would hold the batch for ever).
 """
@@ -28,6 +28,14 @@ def task():
     return load_task(ROOT / "tasks" / "paper_5_1.toml", profile="ur5-cb3")
 
 
+def _next(inbox: queue.Queue, timeout: float = 60.0):
+    """The next answer on the inbox, past the checker's hello (its numeric class)."""
+    while True:
+        event = inbox.get(timeout=timeout)
+        if event[0] != "hello":
+            return event
+
+
 def _weights(task, scale: float, seed: int) -> np.ndarray:
     mean = np.repeat(np.array(task.skill.start), task.promp.n_basis)
     return mean + scale * np.random.default_rng(seed).standard_normal(task.n_weights)
@@ -42,8 +50,8 @@ def test_references_are_the_learners_own_rollouts_bit_for_bit(task):
         for index, w, keep in cases:
             checker.check(7, index, w, keep)
         for index, w, keep in cases:
-            tag, batch, (got_index, r) = inbox.get(timeout=60.0)
-            assert (tag, batch, got_index) == ("reference", "7", index)
+            tag, key, r = _next(inbox)
+            assert (tag, key) == ("reference", (7, index))
             mine = rollout(task, w, keep_execution=keep)
             assert fingerprint(r) == fingerprint(mine)
             assert np.array_equal(r.cost.per_step, mine.cost.per_step)
@@ -52,7 +60,7 @@ def test_references_are_the_learners_own_rollouts_bit_for_bit(task):
                 assert np.array_equal(r.execution.q, mine.execution.q)
     finally:
         checker.close()
-    assert not checker._process.is_alive()
+    assert not checker.alive
 
 
 def test_a_dead_checker_fails_every_check_instead_of_leaving_it_unanswered(task):
@@ -60,15 +68,15 @@ def test_a_dead_checker_fails_every_check_instead_of_leaving_it_unanswered(task)
     checker = ReferenceChecker(task, inbox)
     try:
         assert checker.wait_ready(60.0)
-        os.kill(checker._process.pid, signal.SIGKILL)
-        checker._process.join(timeout=10.0)
+        os.kill(checker.pid, signal.SIGKILL)
+        checker._process.wait(timeout=10.0)
         checker.check(3, 0, _weights(task, 0.01, 3), False)  # sent to a dead child
-        tag, key, message = inbox.get(timeout=10.0)
-        assert (tag, key) == ("check_failed", "3/0")
+        tag, key, message = _next(inbox, 10.0)
+        assert (tag, key) == ("check_failed", (3, 0))
         assert "checker process ended" in message and "-9" in message
         checker.check(3, 1, _weights(task, 0.01, 4), False)  # asked after it died
-        tag, key, message = inbox.get(timeout=10.0)
-        assert (tag, key) == ("check_failed", "3/1") and "checker process ended" in message
+        tag, key, message = _next(inbox, 10.0)
+        assert (tag, key) == ("check_failed", (3, 1)) and "checker process ended" in message
     finally:
         checker.close()
 
@@ -82,7 +90,8 @@ def test_nothing_is_started_until_a_check_is_needed(task):
 def test_each_evaluator_keys_its_spot_checks_with_a_secret_and_stops_its_checker(services, task):
     """Which results are spot-checked must not follow from the run id (every job carries
     it): two evaluators of one run draw different keys. And an evaluator's checker process
-    lives exactly as long as it does, started only when checks are on."""
+    lives exactly as long as it does; with checks off it still gives the run its numeric
+    class and corroborates error results, but builds no simulator before it is asked."""
     from skillbus.messages import Status
     from skillbus.transport import TransportConfig, open_session
     from skillbus_learner.bus import BusConfig, BusEvaluator
@@ -97,13 +106,14 @@ def test_each_evaluator_keys_its_spot_checks_with_a_secret_and_stops_its_checker
         try:
             assert first.dispatcher.config.seed != second.dispatcher.config.seed
             assert first.wait_ready(60.0) and second.wait_ready(60.0) and unchecked.wait_ready(0.0)
-            assert unchecked._checker._process is None
-            processes = [first._checker._process, second._checker._process]
-            assert all(p.is_alive() for p in processes)
+            assert first._checker.warm and not unchecked._checker.warm
+            checkers = [first._checker, second._checker, unchecked._checker]
+            assert all(c.alive for c in checkers)
+            assert unchecked._checker.wait_class(30.0) == first._checker.wait_class(30.0)
         finally:
             for e in (first, second, unchecked):
                 e.close()
-        assert not any(p.is_alive() for p in processes)
+        assert not any(c.alive for c in checkers)
     finally:
         session.close()
 
@@ -126,7 +136,7 @@ def test_a_checker_that_cannot_start_says_so_at_once(task, source, says):
         assert not checker.wait_ready(60.0)
         assert time.monotonic() - began < 30.0
         checker.check(1, 0, _weights(task, 0.01, 5), False)
-        tag, key, message = inbox.get(timeout=10.0)
-        assert (tag, key) == ("check_failed", "1/0") and says in message, message
+        tag, key, message = _next(inbox, 10.0)
+        assert (tag, key) == ("check_failed", (1, 0)) and says in message, message
     finally:
         checker.close()

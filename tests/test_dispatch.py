@@ -33,6 +33,11 @@ def trusting(**kw) -> Dispatcher:
     return Dispatcher(DispatchConfig(verify_first=0, verify_rate=0.0, **kw))
 
 
+def join(d: Dispatcher, worker: str, slots: int, queued: int, now: float, numeric_class: str = "") -> list:
+    """A worker's token, then its credit (rule 1: a credit alone makes no worker)."""
+    return d.on_alive(worker, now) + d.on_credit(worker, slots, queued, now, numeric_class)
+
+
 def answer(d: Dispatcher, send: Send, now: float, result: float | None = None, ok: bool = True,
            rollout: float = 0.03, batch: int | None = None):
     x = value(send.index) if result is None else result
@@ -44,7 +49,7 @@ def answer(d: Dispatcher, send: Send, now: float, result: float | None = None, o
 def test_a_gone_workers_roll_outs_go_to_another_worker():
     d = trusting()
     d.on_alive("a", 0.0)
-    d.on_credit("b", 2, 0, 0.0)  # room for a second roll-out
+    join(d, "b", 2, 0, 0.0)  # room for a second roll-out
     first = sends(d.start_batch(1, 2, 0.0))
     assert sorted(s.worker for s in first) == ["a", "b"]
     on_a = [s for s in first if s.worker == "a"][0]
@@ -68,7 +73,7 @@ def test_a_late_credit_does_not_revive_a_gone_worker_but_a_new_token_does():
 # ---------------------------------------------------------------- rule 2: credits
 def test_a_credit_never_overwrites_the_learners_count_of_jobs_in_flight():
     d = trusting()
-    d.on_credit("a", 2, 0, 0.0)
+    join(d, "a", 2, 0, 0.0)
     first = sends(d.start_batch(1, 6, 0.0))
     assert len(first) == 2  # its capacity
     # A credit sent before the jobs arrived ("2 free") crosses them on the wire: no more jobs.
@@ -81,7 +86,7 @@ def test_a_credit_never_overwrites_the_learners_count_of_jobs_in_flight():
 # ---------------------------------------------------------------- rule 3: windows
 def test_window_grows_to_the_bandwidth_delay_product_and_is_capped():
     d = trusting(max_window=16)
-    d.on_credit("far", 2, 0, 0.0)
+    join(d, "far", 2, 0, 0.0)
     s = sends(d.start_batch(1, 40, 0.0))
     assert len(s) == 2
     # Its first result comes back after 330 ms of which 30 ms were the roll-out: rtt 0.3 s.
@@ -157,11 +162,11 @@ class Cluster:
 def test_a_slow_remote_worker_never_holds_up_a_batch_the_local_one_finishes_sooner():
     local_only = Cluster(trusting(), {"local": (0.001, 0.03)})
     for w in local_only.spec:
-        local_only.d.on_credit(w, 2, 0, 0.0)
+        join(local_only.d, w, 2, 0, 0.0)
     alone = [local_only.run_batch(b, 10) for b in range(1, 6)]
     both = Cluster(trusting(), {"local": (0.001, 0.03), "remote": (0.6, 0.03)})
     for w in both.spec:
-        both.d.on_credit(w, 2, 0, 0.0)
+        join(both.d, w, 2, 0, 0.0)
     together = [both.run_batch(b, 10) for b in range(1, 6)]
     # The first batch tries the remote worker (never measured); once measured it only gets
     # work when it would finish it sooner, so later batches are as fast as the local alone.
@@ -171,11 +176,11 @@ def test_a_slow_remote_worker_never_holds_up_a_batch_the_local_one_finishes_soon
 
 def test_a_remote_worker_helps_when_the_batch_is_long_enough():
     alone = Cluster(trusting(), {"local": (0.001, 0.03)})
-    alone.d.on_credit("local", 2, 0, 0.0)
+    join(alone.d, "local", 2, 0, 0.0)
     t_alone = sum(alone.run_batch(b, 100) for b in range(1, 4))
     both = Cluster(trusting(), {"local": (0.001, 0.03), "remote": (0.3, 0.03)})
     for w in both.spec:
-        both.d.on_credit(w, 2, 0, 0.0)
+        join(both.d, w, 2, 0, 0.0)
     t_both = sum(both.run_batch(b, 100) for b in range(1, 4))
     assert t_both < 0.8 * t_alone
     assert both.sent["remote"] > 0
@@ -184,7 +189,7 @@ def test_a_remote_worker_helps_when_the_batch_is_long_enough():
 def _run_time(workers: dict[str, tuple[float, float]], batches: int = 10, size: int = 11) -> float:
     c = Cluster(trusting(), workers)
     for w in c.spec:
-        c.d.on_credit(w, 1, 0, 0.0)
+        join(c.d, w, 1, 0, 0.0)
     return sum(c.run_batch(b, size) for b in range(1, batches + 1))
 
 
@@ -202,8 +207,8 @@ def test_adding_a_remote_worker_never_slows_a_run_of_the_dispatcher(rtt, least):
 # ---------------------------------------------------------------- rule 5: deadlines
 def test_a_roll_out_past_its_deadline_is_sent_again_and_the_first_result_wins():
     d = trusting(rollout_timeout=1.0, backup_tasks=False)
-    d.on_credit("a", 1, 0, 0.0)
-    d.on_credit("b", 1, 0, 0.0)
+    join(d, "a", 1, 0, 0.0)
+    join(d, "b", 1, 0, 0.0)
     first = sends(d.start_batch(1, 1, 0.0))
     assert len(first) == 1
     late = first[0]
@@ -220,7 +225,7 @@ def test_a_roll_out_past_its_deadline_is_sent_again_and_the_first_result_wins():
 def test_backup_tasks_duplicate_a_stalled_roll_out_and_are_never_accepted_twice():
     c = Cluster(trusting(), {"a": (0.001, 0.03), "b": (0.001, 0.03)})
     for w in c.spec:
-        c.d.on_credit(w, 1, 0, 0.0)
+        join(c.d, w, 1, 0, 0.0)
     c.run_batch(1, 4)  # both measured at 30 ms
     c.spec["b"] = (0.001, 2.0)  # then b stalls (a busy machine) for its next roll-out
     took = c.run_batch(2, 4)
@@ -240,8 +245,8 @@ def test_backup_tasks_duplicate_a_stalled_roll_out_and_are_never_accepted_twice(
 # ---------------------------------------------------------------- rule 7: acceptance
 def test_results_from_a_worker_not_sent_that_roll_out_are_rejected():
     d = trusting()
-    d.on_credit("a", 1, 0, 0.0)
-    d.on_credit("eve", 1, 0, 0.0)
+    join(d, "a", 1, 0, 0.0)
+    join(d, "eve", 1, 0, 0.0)
     s = [x for x in sends(d.start_batch(1, 2, 0.0)) if x.worker == "a"][0]
     d.on_result("eve", 1, s.index, s.attempt, True, "", fp(0.0), 0.0, 0.01)  # forged under its own id
     d.on_result("mallory", 1, s.index, s.attempt, True, "", fp(0.0), 0.0, 0.01)  # unknown id
@@ -250,7 +255,7 @@ def test_results_from_a_worker_not_sent_that_roll_out_are_rejected():
 
 def test_error_results_are_retried_and_a_roll_out_failing_every_attempt_fails_the_run():
     d = trusting(max_attempts=3)
-    d.on_credit("a", 1, 0, 0.0)
+    join(d, "a", 1, 0, 0.0)
     s = sends(d.start_batch(1, 1, 0.0))[0]
     for attempt in range(2):
         nxt = sends(answer(d, s, 0.1 * (attempt + 1), ok=False))
@@ -261,9 +266,103 @@ def test_error_results_are_retried_and_a_roll_out_failing_every_attempt_fails_th
     assert "roll-out 0 of batch 1 failed 3 times" in failed[0].message
 
 
+def test_forged_error_results_never_fail_a_run_the_learners_own_roll_out_settles_them():
+    # Anyone may put an error result under an honest worker's id: believed only if the
+    # learner's own roll-out fails too (rule 7, corroborate_errors).
+    d = trusting(max_attempts=2, corroborate_errors=True)
+    join(d, "a", 1, 0, 0.0)
+    s = sends(d.start_batch(1, 1, 0.0))[0]
+    actions = answer(d, s, 0.1, ok=False)  # a forger answers first, in a's name
+    assert Verify(0) in actions and not any(isinstance(a, Fail) for a in actions)
+    for attempt in range(1, 6):  # every re-dispatch is forged too: still no Fail
+        again = sends(actions)
+        actions = answer(d, again[0], 0.1 + attempt, ok=False) if again else []
+        assert not any(isinstance(a, Fail) for a in actions)
+    assert d.counts["verified"] == 1 and not d.done  # one reference asked for, whatever the count
+    d.on_reference(0, fp(value(0)), value(0), 9.0)
+    assert d.done and d.results() == [value(0)]
+    assert {e["kind"] for e in d.spoofed} == {"error"} and len(d.spoofed) == d.counts["errors"] == 2
+    assert all(e["contradicted_by"] == "the learner's own roll-out" and e["worker"] == "a" for e in d.spoofed)
+
+
+def test_an_error_result_contradicted_by_an_accepted_result_counts_as_spoofed():
+    d = trusting(corroborate_errors=True)
+    join(d, "a", 2, 0, 0.0)
+    join(d, "b", 2, 0, 0.0)
+    s = sends(d.start_batch(1, 1, 0.0))[0]
+    redo = sends(answer(d, s, 0.1, ok=False))
+    answer(d, redo[0], 0.2)  # the re-dispatch's honest answer
+    assert d.done and d.results() == [value(0)]
+    assert [(e["kind"], e["contradicted_by"]) for e in d.spoofed] == [("error", f"{redo[0].worker}'s result")]
+    d.on_reference(0, fp(value(0)), value(0), 0.3)  # the reference asked for comes late: nothing changes
+    assert d.results() == [value(0)] and len(d.spoofed) == 1
+
+
+def test_an_error_the_learners_own_roll_out_shares_fails_the_run_naming_both():
+    d = trusting(corroborate_errors=True)
+    join(d, "a", 1, 0, 0.0)
+    s = sends(d.start_batch(1, 1, 0.0))[0]
+    answer(d, s, 0.1, ok=False)
+    failed = d.on_reference_failed(0, "ValueError: the roll-out's cost is not finite", 0.2)
+    assert len(failed) == 1 and isinstance(failed[0], Fail)
+    assert "learner's own roll-out" in failed[0].message and "not finite" in failed[0].message
+    assert "1 error result(s) agree: a (attempt 0): boom" in failed[0].message
+
+
+# ---------------------------------------------------------------- rule 1 again: ghosts
+def test_credits_without_a_token_make_no_worker_and_a_later_token_takes_its_credit():
+    d = trusting()
+    join(d, "real", 1, 0, 0.0)
+    for i in range(500):  # 500 credits for 200 ids that never had a token
+        assert d.on_credit(f"ghost-{i % 200}", 64, 0, 0.0) == []
+    assert d.usable() == ["real"] and sorted(d.workers) == ["real"]
+    assert d.counts["credits_without_token"] == 500
+    started = sends(d.start_batch(1, 4, 0.0))
+    assert {x.worker for x in started} == {"real"}
+    # A credit that overtook its token is not lost: the token brings it in.
+    d.on_credit("late-token", 3, 0, 0.1, "class-a")
+    d.on_alive("late-token", 0.2)
+    assert d.workers["late-token"].slots == 3 and d.workers["late-token"].numeric_class == "class-a"
+    # Bounded: a flood of ids keeps only the newest.
+    for i in range(5000):
+        d.on_credit(f"flood-{i}", 1, 0, 0.3)
+    assert len(d._unannounced) <= 1024
+
+
+# ---------------------------------------------------------------- rule 10: numeric class
+def test_only_workers_of_the_runs_numeric_class_get_jobs_the_others_are_named():
+    d = trusting()
+    join(d, "same", 2, 0, 0.0, "x86_64/pinned")
+    join(d, "other", 2, 0, 0.0, "aarch64/native")
+    join(d, "old", 2, 0, 0.0)  # announces no class
+    d.on_alive("quiet", 0.0)  # no credit yet: class unknown
+    d.set_run_class("x86_64/pinned", 0.0)
+    assert d.usable() == ["same"]
+    assert d.incompatible() == {"old": "", "other": "aarch64/native"}
+    assert d.unannounced() == ["quiet"]
+    todo = sends(d.start_batch(1, 6, 0.0))
+    for step in range(20):  # bounded: 6 roll-outs, 2 at a time
+        assert {x.worker for x in todo} <= {"same"}
+        if not todo:
+            break
+        x, todo = todo[0], todo[1:]
+        todo += sends(answer(d, x, 0.1 * (step + 1)))
+    assert d.done and d.results() == [value(i) for i in range(6)]
+    # The quiet worker announces the run's class: it takes part from then on.
+    d.on_credit("quiet", 2, 0, 1.0, "x86_64/pinned")
+    assert sorted(d.usable()) == ["quiet", "same"] and d.unannounced() == []
+
+
+def test_without_a_run_class_every_class_is_accepted():
+    d = trusting()
+    join(d, "a", 1, 0, 0.0, "one")
+    join(d, "b", 1, 0, 0.0, "two")
+    assert sorted(d.usable()) == ["a", "b"] and d.incompatible() == {}
+
+
 def test_results_of_another_batch_are_late_duplicates():
     d = trusting()
-    d.on_credit("a", 1, 0, 0.0)
+    join(d, "a", 1, 0, 0.0)
     s = sends(d.start_batch(1, 1, 0.0))[0]
     d.start_batch(2, 1, 0.1)
     answer(d, s, 0.2, batch=1)
@@ -273,7 +372,7 @@ def test_results_of_another_batch_are_late_duplicates():
 # ---------------------------------------------------------------- rule 8: trust
 def test_an_untrusted_workers_results_wait_for_one_check_then_flow():
     d = Dispatcher(DispatchConfig(verify_first=1, verify_rate=0.0))
-    d.on_credit("a", 4, 0, 0.0)
+    join(d, "a", 4, 0, 0.0)
     started = d.start_batch(1, 4, 0.0)
     s = sends(started)
     # One check at a time, started with the first job (computed while the worker computes).
@@ -292,8 +391,8 @@ def test_an_untrusted_workers_results_wait_for_one_check_then_flow():
 
 def test_a_lying_worker_is_quarantined_its_results_discarded_and_rolled_out_again():
     d = Dispatcher(DispatchConfig(verify_first=1, verify_rate=0.0))
-    d.on_credit("honest", 2, 0, 0.0)
-    d.on_credit("liar", 2, 0, 0.0)
+    join(d, "honest", 2, 0, 0.0)
+    join(d, "liar", 2, 0, 0.0)
     out = d.start_batch(1, 4, 0.0)
     s = sends(out)
     for x in s:
@@ -319,7 +418,7 @@ def test_a_lying_worker_is_quarantined_its_results_discarded_and_rolled_out_agai
 
 def test_spot_checks_of_a_trusted_worker_hold_the_result_until_checked():
     d = Dispatcher(DispatchConfig(verify_first=0, verify_rate=1.0))
-    d.on_credit("a", 1, 0, 0.0)
+    join(d, "a", 1, 0, 0.0)
     d.workers["a"].trusted = True
     started = d.start_batch(1, 1, 0.0)
     s = sends(started)[0]
@@ -335,7 +434,7 @@ def test_the_default_check_rate_costs_few_roll_outs():
     """Cost of trust at the defaults: every worker's first result, then 5 %."""
     c = Cluster(Dispatcher(DispatchConfig()), {f"w{i}": (0.001, 0.03) for i in range(4)})
     for w in c.spec:
-        c.d.on_credit(w, 2, 0, 0.0)
+        join(c.d, w, 2, 0, 0.0)
     n_batches, n = 50, 10
     for b in range(1, n_batches + 1):
         c.run_batch(b, n)
@@ -351,7 +450,7 @@ def test_64_workers_at_100_ms_run_every_roll_out_exactly_once_within_their_windo
     c = Cluster(Dispatcher(DispatchConfig(verify_first=1, verify_rate=0.05)), workers,
                 liars={"w13": lambda i: -1.0})
     for w in workers:
-        c.d.on_credit(w, 2, 0, 0.0)
+        join(c.d, w, 2, 0, 0.0)
     for b in range(1, 21):
         c.run_batch(b, 200)
         assert c.d.results() == [value(i) for i in range(200)]
@@ -371,7 +470,7 @@ def test_config_is_validated():
 
 def test_two_different_answers_under_one_id_are_settled_by_the_reference_and_the_id_kept():
     d = Dispatcher(DispatchConfig(verify_first=1, verify_rate=0.0))
-    d.on_credit("x", 1, 0, 0.0)
+    join(d, "x", 1, 0, 0.0)
     started = d.start_batch(1, 1, 0.0)
     s = sends(started)[0]
     assert [a for a in started if isinstance(a, Verify)] == [Verify(0)]  # x is not trusted yet
@@ -393,8 +492,8 @@ def test_two_different_answers_under_one_id_are_settled_by_the_reference_and_the
 
 def test_an_impersonated_worker_quarantined_first_is_rehabilitated_by_its_own_right_answer():
     d = Dispatcher(DispatchConfig(verify_first=1, verify_rate=0.0))
-    d.on_credit("x", 1, 0, 0.0)
-    d.on_credit("y", 1, 0, 0.0)
+    join(d, "x", 1, 0, 0.0)
+    join(d, "y", 1, 0, 0.0)
     s = [a for a in sends(d.start_batch(1, 2, 0.0)) if a.worker == "x"][0]
     answer(d, s, 0.01, result=0.0)  # forged in x's name
     actions = d.on_reference(s.index, fp(value(s.index)), value(s.index), 0.02)  # the check beats x's answer
@@ -409,7 +508,7 @@ def test_a_check_starts_with_its_job_so_a_checked_result_waits_little():
     def batch_times(cfg):
         c = Cluster(Dispatcher(cfg), {"a": (0.001, 0.03), "b": (0.001, 0.03)})
         for w in c.spec:
-            c.d.on_credit(w, 2, 0, 0.0)
+            join(c.d, w, 2, 0, 0.0)
         return [c.run_batch(b, 10) for b in range(1, 21)], c
 
     checked, c = batch_times(DispatchConfig(verify_first=1, verify_rate=0.2))
@@ -427,7 +526,7 @@ def test_an_impersonated_untrusted_worker_never_stalls_the_batch():
     then x's own; the check came back last. Settling the first as spoofed must go on to
     x's other held results: it once left them waiting for a check nothing would start."""
     d = Dispatcher(DispatchConfig(verify_first=1, verify_rate=0.0))
-    d.on_credit("x", 4, 0, 0.0)
+    join(d, "x", 4, 0, 0.0)
     started = d.start_batch(1, 3, 0.0)
     s = sends(started)
     assert [a.index for a in started if isinstance(a, Verify)] == [0]

@@ -25,6 +25,7 @@ from skillbus.runs import read_curve, read_run
 from skillbus.status import collect_status, format_status
 from skillbus.task import load_task
 from skillbus.transport import TransportConfig, keys, open_session, put, serve_queries, subscribe_to_queue
+from skillbus_learner.run import run_id_of
 
 from .conftest import ROOT, wait_for
 
@@ -185,7 +186,7 @@ def test_worker_started_mid_run_receives_work(services, task, tmp_path):
         capture_output=True, text=True, timeout=60,
     )
     assert status.returncode == 0, status.stderr
-    assert f"{out.name}: running, paper_5_1 bayes-pi2 seed 1" in status.stdout
+    assert f"{run_id_of(out)}: running, paper_5_1 bayes-pi2 seed 1" in status.stdout
     assert "2 worker(s) alive" in status.stdout
     meta, arrays = finished_run(proc, out, timeout=120)
     served = late_log.read_text().count(" done ")
@@ -329,7 +330,7 @@ def test_learner_rejects_bad_messages_and_ignores_late_and_duplicate_results(ser
     endpoint = services.router()
     services.worker("w")
     out = tmp_path / "run"
-    run_id = out.name
+    run_id = run_id_of(out)
     bus = _Bus(endpoint)
     bus.subscribe(keys.result(run_id))
     wait_for_subscriber(endpoint, keys.result(run_id))  # the router forwards the results to us from the first

@@ -41,6 +41,7 @@ ERRORS = [
     ("skillbus.ur5_model", "ModelError", RuntimeError),
     ("skillbus.harness", "ServiceError", RuntimeError),
     ("skillbus_learner.bus", "NoWorkersError", RuntimeError),
+    ("skillbus_learner.bus", "IncompatibleWorkersError", RuntimeError),
     ("skillbus_learner.bus", "RolloutFailedError", RuntimeError),
     ("skillbus_recorder.client", "RecorderError", RuntimeError),
 ]

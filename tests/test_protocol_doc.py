@@ -246,7 +246,7 @@ def test_nested_maps_are_documented():
 
 def test_msgpack_hex_is_the_credit_example():
     (hex_block,) = blocks("text", "msgpack-hex")
-    (credit,) = [b for b in MESSAGE_BLOCKS if json.loads(b.text)["type"] == "credit"]
+    credit = [b for b in MESSAGE_BLOCKS if json.loads(b.text)["type"] == "credit"][0]  # the first, the shortest
     data = bytes.fromhex(hex_block.text.replace(" ", "").replace("\n", ""))
     assert data == example_bytes(credit)
     m = re.search(r"these (\d+) bytes", DOC.read_text())
@@ -976,3 +976,17 @@ def test_run_id_paragraph():
     example = re.search(r"e\.g\. `(paper_5_1_bayes-pi2_s0_[0-9-]+)`", text).group(1)
     dt.datetime.strptime(example[len(prefix):], m.group(1))
     assert re.fullmatch(messages._ID, example)
+
+
+def test_run_ids_follow_the_paragraph_and_never_collide():
+    import hashlib
+
+    from skillbus_learner.run import run_id_of
+
+    text = section_text("## 1. Transport")
+    assert "BLAKE2b digest (4 bytes) of the folder's" in text and "absolute path" in text
+    a, b = ROOT / "runs" / "a" / "exp", ROOT / "runs" / "b" / "exp"
+    assert run_id_of(a) != run_id_of(b)
+    assert run_id_of(a) == "exp-" + hashlib.blake2b(str(a.resolve()).encode(), digest_size=4).hexdigest()
+    odd = run_id_of(ROOT / "runs" / ("my run: " + "x" * 200))
+    assert re.fullmatch(messages._ID, odd) and odd.startswith("my-run--xxx") and len(odd) == 100 + 9

@@ -16,6 +16,7 @@ from skillbus.messages import Job, Result, TaskBlob, decode, encode
 from skillbus.runs import read_curve, read_run
 from skillbus.task import load_task
 from skillbus.transport import TransportConfig, keys, open_session, put, subscribe_to_queue
+from skillbus_learner.run import run_id_of
 
 from .conftest import ROOT, wait_for
 
@@ -104,10 +105,11 @@ def test_live_learner_survives_10000_random_messages(services, tmp_path):
     try:
         wait_for(lambda: (out / "curve.csv").exists() and len(read_curve(out)["update"]) >= 1, 60, "the first row")
         before = rss_mb(proc.pid)
-        template = msgpack.unpackb(encode(Result(out.name, 1, 0, 0, "fuzzer", True, per_step=np.zeros(376))))
+        run_id = run_id_of(out)
+        template = msgpack.unpackb(encode(Result(run_id, 1, 0, 0, "fuzzer", True, per_step=np.zeros(376))))
         rng = np.random.default_rng(1)
         for i, payload in enumerate(random_messages(rng, N_MESSAGES, template)):
-            put(session, keys.result(out.name) if i % 2 else keys.credit(f"fuzzer-{i % 7}"), payload)
+            put(session, keys.result(run_id) if i % 2 else keys.credit(f"fuzzer-{i % 7}"), payload)
         after = rss_mb(proc.pid) if proc.poll() is None else before
     finally:
         session.close()

@@ -14,11 +14,13 @@ import time
 import numpy as np
 import pytest
 
+from skillbus.fpenv import numeric_class
 from skillbus.messages import Credit, Job, Result, decode, encode
 from skillbus.transport import TransportConfig, keys, open_session, put, subscribe_to_queue
+from skillbus_learner.run import run_id_of
 
 from .conftest import wait_for
-from .test_distributed import TASK, finished_run, reference, task  # noqa: F401  (fixture)
+from .test_distributed import TASK, finished_run, reference, task, updates_done  # noqa: F401  (fixture)
 
 pytestmark = pytest.mark.slow
 
@@ -46,7 +48,9 @@ class _Attacker:
         deadline = time.monotonic() + 300  # bounded: the test ends long before
         while not self.stop.is_set() and time.monotonic() < deadline:
             if self.token is not None and time.monotonic() - last_credit > 0.2:
-                put(self.session, keys.credit(self.worker_id), encode(Credit(self.worker_id, 64)))
+                # The run's numeric class is no secret (status shows it): claiming it buys jobs, not trust.
+                put(self.session, keys.credit(self.worker_id),
+                    encode(Credit(self.worker_id, 64, numeric_class=numeric_class())))
                 last_credit = time.monotonic()
             try:
                 _, key, payload = self.inbox.get(timeout=0.05)
@@ -57,9 +61,13 @@ class _Attacker:
             except Exception:
                 continue
             worker = keys.last(key)  # answer as whoever the job was meant for
-            put(self.session, keys.result(job.run_id),
-                encode(Result(job.run_id, job.batch, job.index, job.attempt, worker, True, **self.forge(job),
-                              rollout_seconds=0.001)))
+            forged = self.forge(job)
+            if forged is None:  # a forged error result
+                answer = Result(job.run_id, job.batch, job.index, job.attempt, worker, False, error="forged failure")
+            else:
+                answer = Result(job.run_id, job.batch, job.index, job.attempt, worker, True, **forged,
+                                rollout_seconds=0.001)
+            put(self.session, keys.result(job.run_id), encode(answer))
             self.answered += 1
 
     def close(self) -> None:
@@ -132,3 +140,71 @@ def test_a_worker_whose_costs_are_subtly_wrong_is_quarantined(services, task, tm
         bad.close()
     assert np.array_equal(arrays["weights"], reference(task, "pi2", 3))
     assert [q["worker"] for q in meta["quarantined"]] == ["broken-1-bbbbbb"]
+
+
+def test_forged_error_results_under_the_honest_workers_id_never_end_a_run(services, task, tmp_path):  # noqa: F811
+    """Anyone who may put results can answer every job first with `ok: false` in the honest
+    worker's name: that used to end a run 30-85 ms after its first job, blaming the worker.
+    An error is believed only when the learner's own roll-out fails too. A flood of garbage
+    beside it costs a few log lines, not one per message."""
+    endpoint = services.router()
+    services.worker("honest")
+    (honest,) = [w["id"] for w in services.ready["honest"]["workers"]]
+    forger = _Attacker(endpoint, "unused", "skillbus/job/**", declare_token=False, forge=lambda job: None)
+    flood = open_session(TransportConfig(connect=(endpoint,)))
+    out = tmp_path / "run"
+    try:
+        proc, log = services.learner(TASK, out, "--updates", "3", "--algorithm", "pi2", "--seed", "0")
+        wait_for(lambda: updates_done(out) >= 0 or proc.poll() is not None, 60, "the first update")
+        for i in range(5000):  # garbage on the run's result key and on the credit keys
+            put(flood, keys.result(run_id_of(out)) if i % 2 else keys.credit(honest), b"\x93garbage" + bytes([i % 256]))
+        meta, arrays = finished_run(proc, out, timeout=300)
+    finally:
+        forger.close()
+        flood.close()
+    assert forger.answered >= 3
+    assert np.array_equal(arrays["weights"], reference(task, "pi2", 3))
+    assert meta["quarantined"] == []
+    errors = [e for e in meta["bus"]["spoofed"] if e.get("kind") == "error"]
+    assert errors and {e["worker"] for e in errors} == {honest} and meta["bus"]["errors_spoofed"] == len(errors)
+    assert meta["bus"]["rejected"] >= 2500
+    text = log.read_text()
+    # Counted, not a line each; and nothing says the honest worker failed.
+    assert len(text) < 60_000, f"{len(text)} bytes of log for 5000 rejected messages"
+    assert sum("rejected" in line for line in text.splitlines()) <= 20
+    assert not any("failed" in line and honest in line for line in text.splitlines())
+    assert "more: rejected results" in text or "more: rejected credits" in text
+
+
+def test_ghost_credits_without_tokens_make_no_workers(services, task, tmp_path):  # noqa: F811
+    """500 credits for 200 ids that never had a liveliness token: none is a worker, no job
+    goes to a ghost, and the run takes its usual time even without backup tasks."""
+    endpoint = services.router()
+    services.worker("honest")
+    (honest,) = [w["id"] for w in services.ready["honest"]["workers"]]
+    ghosts = open_session(TransportConfig(connect=(endpoint,)))
+    stop = threading.Event()
+
+    def haunt() -> None:
+        deadline = time.monotonic() + 120  # bounded: the run ends long before
+        while not stop.is_set() and time.monotonic() < deadline:
+            for i in range(500):
+                ghost = f"ghost-{i % 200}-aaaaaa"
+                put(ghosts, keys.credit(ghost), encode(Credit(ghost, 64, numeric_class=numeric_class())))
+            stop.wait(0.5)
+
+    thread = threading.Thread(target=haunt, daemon=True)
+    thread.start()
+    out = tmp_path / "run"
+    try:
+        proc, _ = services.learner(TASK, out, "--updates", "3", "--algorithm", "pi2", "--seed", "0",
+                                   "--no-backup-tasks")
+        meta, arrays = finished_run(proc, out, timeout=120)
+    finally:
+        stop.set()
+        thread.join(timeout=10)
+        ghosts.close()
+    assert np.array_equal(arrays["weights"], reference(task, "pi2", 3))
+    assert meta["bus"]["workers"] == [honest]
+    assert meta["bus"]["credits_without_token"] >= 500
+    assert meta["bus"]["redispatched"] == 0  # nothing was sent to a ghost and waited out

@@ -4,8 +4,13 @@
 the sans-I/O dispatcher (skillbus.dispatch, whose docstring lists every rule: credits,
 liveliness, windows, placement, deadlines, backup tasks, acceptance, trust). The adapter
 only translates: Zenoh messages into the dispatcher's events, its actions into puts
-(``Send``), the learner's own reference roll-outs (``Verify``, in a child process:
-skillbus_learner.checker) and errors (``Fail``), and logs the quarantines.
+(``Send``), the learner's own reference roll-outs (``Verify``, in a child process or a
+remote `skillbus checker`: skillbus_learner.checker) and errors (``Fail``), and logs the
+quarantines. The run's numeric class is its checker's (rule 10): workers of other
+classes are named, once, and get nothing; with none of its class alive, the run fails
+within ``incompatible_timeout`` naming the classes it sees. What it rejects is logged
+with counts, at most a few lines a kind every ``LOG_EVERY`` s, and blames only the id a
+message claims, never a worker it cannot know sent it.
 
 The results are put back in index order, so the learner sees exactly what the
 in-process evaluator gives: the same weights, bit for bit, whatever ran where.
@@ -25,15 +30,17 @@ import numpy as np
 
 from skillbus.dispatch import DispatchConfig, Dispatcher, Fail, Quarantine, Send, Verify
 from skillbus.errors import SkillbusError, UsageError
+from skillbus.fpenv import numeric_class as own_numeric_class
 from skillbus.messages import Credit, Job, MessageError, Result, Status, TaskBlob, decode, encode
 from skillbus.rollout import RolloutResult, fingerprint, from_message
 from skillbus.task import Task
 from skillbus.transport import keys, put, serve_queries, subscribe_liveliness_to_queue, subscribe_to_queue
 from skillbus.ur5_model import N_JOINTS
 
-from .checker import ReferenceChecker
+from .checker import ReferenceChecker, RemoteChecker
 
-__all__ = ["BusConfig", "BusEvaluator", "NoWorkersError", "RolloutFailedError", "fingerprint"]
+__all__ = ["BusConfig", "BusEvaluator", "NoWorkersError", "IncompatibleWorkersError", "RolloutFailedError",
+           "fingerprint"]
 
 log = logging.getLogger("skillbus.learner")
 
@@ -42,8 +49,48 @@ class NoWorkersError(SkillbusError, RuntimeError):
     """No rollout worker was alive for longer than the configured time."""
 
 
+class IncompatibleWorkersError(NoWorkersError):
+    """Workers are alive, but none of the run's numeric class."""
+
+
 class RolloutFailedError(SkillbusError, RuntimeError):
     """A roll-out failed on every attempt."""
+
+
+#: Seconds between the summary lines of a rejected kind of message (after its first few).
+LOG_EVERY = 10.0
+#: Lines of one kind logged in full before the counting starts.
+LOG_FIRST = 3
+
+
+class _Tally:
+    """Log a kind of event in full a few times, then as counts every LOG_EVERY s: a flood
+    of garbage costs a few log lines, not a line per message."""
+
+    def __init__(self, logger: logging.Logger, clock=time.monotonic) -> None:
+        self.log = logger
+        self.clock = clock
+        self.seen: dict[str, int] = {}
+        self.unsaid: dict[str, int] = {}
+        self.said_at: dict[str, float] = {}
+
+    def __call__(self, kind: str, level: int, msg: str, *args) -> None:
+        n = self.seen[kind] = self.seen.get(kind, 0) + 1
+        if n <= LOG_FIRST:
+            self.log.log(level, msg + (" (more of these are counted, not logged)" if n == LOG_FIRST else ""), *args)
+            self.said_at[kind] = self.clock()
+            return
+        self.unsaid[kind] = self.unsaid.get(kind, 0) + 1
+        self.flush(level, kind)
+
+    def flush(self, level: int = logging.WARNING, only: str | None = None, force: bool = False) -> None:
+        now = self.clock()
+        for kind in [only] if only is not None else list(self.unsaid):
+            count = self.unsaid.get(kind, 0)
+            if count and (force or now - self.said_at.get(kind, 0.0) >= LOG_EVERY):
+                self.log.log(level, "%d more: %s (%d in all)", count, kind, self.seen[kind])
+                self.unsaid[kind] = 0
+                self.said_at[kind] = now
 
 
 @dataclass(frozen=True)
@@ -66,6 +113,15 @@ class BusConfig:
         (skillbus.dispatch.DispatchConfig).
     backup_tasks : bool
         Idle workers duplicate the slowest outstanding roll-outs of a batch.
+    checker : str or None
+        The id of a `skillbus checker` whose numeric class becomes the run's (a mixed
+        fleet: workers on machines of another kind than the learner's); None: a checker
+        process on this machine.
+    incompatible_timeout : float
+        Seconds a run waits, with workers alive but none of its class, before it fails
+        naming their classes.
+    checker_timeout : float
+        Seconds to wait for the checker's numeric class before the first batch.
     """
 
     rollout_timeout: float = 10.0
@@ -75,9 +131,13 @@ class BusConfig:
     verify_first: int = 1
     verify_rate: float = 0.05
     backup_tasks: bool = True
+    checker: str | None = None
+    incompatible_timeout: float = 3.0
+    checker_timeout: float = 30.0
 
     def __post_init__(self) -> None:
-        for name in ("rollout_timeout", "no_worker_timeout", "status_interval"):
+        for name in ("rollout_timeout", "no_worker_timeout", "status_interval", "incompatible_timeout",
+                     "checker_timeout"):
             if not getattr(self, name) > 0:
                 raise UsageError(f"{name} is {getattr(self, name)}, expected > 0 s")
         if self.max_attempts < 1:
@@ -92,7 +152,7 @@ class BusConfig:
     def dispatch(self, seed: int = 0) -> DispatchConfig:
         return DispatchConfig(rollout_timeout=self.rollout_timeout, max_attempts=self.max_attempts,
                               verify_first=self.verify_first, verify_rate=self.verify_rate,
-                              backup_tasks=self.backup_tasks, seed=seed)
+                              backup_tasks=self.backup_tasks, corroborate_errors=True, seed=seed)
 
 
 class BusEvaluator:
@@ -131,12 +191,19 @@ class BusEvaluator:
         self._task_blob = encode(TaskBlob(task.digest(), task.source, task.profile_override))
         self._weights = np.zeros((0, 0))
         self._keep: list[bool] = []
-        # The reference roll-outs of trust checks (Verify) run in a child process (on a
-        # thread here they held the GIL and starved the dispatch), started now so that it
-        # is ready by the time the first results come back.
-        self._checker = ReferenceChecker(task, self.inbox)
-        if config.checks:
-            self._checker.start()
+        self._tally = _Tally(log)
+        self._told: dict[str, str] = {}  # workers of another class, logged once: id -> class
+        self._spoofed_told = 0
+        # The run's reference: its numeric class, its trust checks and the corroboration of
+        # error results (Verify). A child process here (on a thread it held the GIL and
+        # starved the dispatch), or a remote checker; started now so that it is ready by the
+        # time the first results come back.
+        self._checker: ReferenceChecker | RemoteChecker
+        if config.checker:
+            self._checker = RemoteChecker(session, config.checker, task, run_id, self.inbox)
+        else:
+            self._checker = ReferenceChecker(task, self.inbox, warm=config.checks)
+        self._checker.start()
         # Workers alive now. Asked before the liveliness subscriber is declared: once it
         # is, zenoh 1.10 answers this session's liveliness queries with nothing.
         now = time.monotonic()
@@ -181,6 +248,31 @@ class BusEvaluator:
         return sorted(self.dispatcher.workers)
 
     @property
+    def numeric_class(self) -> str | None:
+        """The run's numeric class: its checker's (None until it is known)."""
+        return self.dispatcher.run_class
+
+    @property
+    def incompatible(self) -> list[dict]:
+        """Workers of another class than the run's seen during the run (for run.json)."""
+        return [{"worker": w, "numeric_class": c or "none announced"} for w, c in sorted(self._told.items())]
+
+    @property
+    def worker_classes(self) -> dict[str, str | None]:
+        """The numeric class each worker announced (None: no credit seen)."""
+        return {w: s.numeric_class for w, s in sorted(self.dispatcher.workers.items())}
+
+    @property
+    def checker_info(self) -> dict:
+        """Where the run's references are computed, and with what (for run.json)."""
+        info = dict(self._checker.info or {})
+        info["kind"] = self._checker.kind
+        if isinstance(self._checker, RemoteChecker):
+            info["id"] = self._checker.checker_id
+        info.pop("checker", None)
+        return info
+
+    @property
     def counts(self) -> dict:
         return dict(self.dispatcher.counts)
 
@@ -211,6 +303,9 @@ class BusEvaluator:
             verified=c["verified"],
             backups=c["backups"],
             quarantined=tuple(q["worker"] for q in self.dispatcher.quarantined),
+            numeric_class=self.dispatcher.run_class or "",
+            incompatible=tuple(self.dispatcher.incompatible().items()),
+            spoofed=len(self.dispatcher.spoofed),
             time=time.time(),
             **changes,
         )
@@ -223,7 +318,54 @@ class BusEvaluator:
         checks wait for the checker); a benchmark calls it, as it warms its pools."""
         return not self.config.checks or self._checker.wait_ready(timeout)
 
+    def _set_run_class(self) -> None:
+        """Wait for the checker's numeric class and make it the run's (rule 10)."""
+        where = (f"the checker {self.config.checker} (start it with `skillbus checker --id {self.config.checker}` "
+                 "on a trusted machine of the class the workers have)") if self.config.checker \
+            else "the learner's checker process"
+        cls = self._checker.wait_class(self.config.checker_timeout)
+        if cls is None:
+            why = self._checker.dead or f"it announced none within {self.config.checker_timeout:g} s"
+            msg = f"no numeric class from {where}: {why}"
+            self.publish_status(state="failed", message=msg)
+            raise RolloutFailedError(msg)
+        own = own_numeric_class()
+        log.info("run %s: numeric class %s (%s checker%s)%s", self.run_id, cls, self._checker.kind,
+                 f" {self.config.checker}" if self.config.checker else "",
+                 "" if cls == own else f"; this learner's own is {own}")
+        self._apply(self.dispatcher.set_run_class(cls, time.monotonic()))
+
+    def _tell_incompatible(self) -> None:
+        """Log each worker of another class once, with both classes and how to fix it."""
+        for worker, cls in self.dispatcher.incompatible().items():
+            if worker in self._told:
+                continue
+            self._told[worker] = cls
+            if len(self._told) > 20:
+                self._tally("workers of another numeric class", logging.WARNING, "worker %s: another class", worker)
+                continue
+            log.warning("worker %s is of numeric class %s, not this run's %s: it gets no jobs of run %s (not a "
+                        "fault: its roll-outs differ in the last bits). Fix: run workers of the run's class (import "
+                        "skillbus before numpy, no SKILLBUS_NATIVE_FLOAT, the same numpy, pybullet and skillbus), "
+                        "or learn with `--checker ID` of a `skillbus checker` on a trusted machine of class %s",
+                        worker, cls or "(none announced: skillbus < 0.3?)", self.dispatcher.run_class, self.run_id,
+                        cls or "?")
+
+    def _tell_spoofed(self) -> None:
+        for e in self.dispatcher.spoofed[self._spoofed_told:]:
+            if e.get("kind") == "error":
+                self._tally("spoofed error results", logging.WARNING,
+                            "the error result for roll-out %d/%d under worker id %s is contradicted by %s: counted "
+                            "as spoofed", e["batch"], e["index"], e["worker"], e["contradicted_by"])
+            else:
+                self._tally("spoofed answers", logging.WARNING,
+                            "an answer to roll-out %d/%d under worker id %s was not the roll-out's, and another "
+                            "under that id was: counted as spoofed, and every later result under that id is checked",
+                            e["batch"], e["index"], e["worker"])
+        self._spoofed_told = len(self.dispatcher.spoofed)
+
     def close(self) -> None:
+        self._tally.flush(force=True)
         self._stop.set()
         for t in self._threads:
             t.join(timeout=2.0)
@@ -243,6 +385,8 @@ class BusEvaluator:
         keep = [bool(keep_execution)] * n if isinstance(keep_execution, (bool, np.bool_)) else list(keep_execution)
         if len(keep) != n:
             raise ValueError(f"keep_execution has {len(keep)} values for {n} roll-outs")
+        if self.dispatcher.run_class is None:
+            self._set_run_class()
         self.batch += 1
         self._weights, self._keep = weights, keep
         self._apply(self.dispatcher.start_batch(self.batch, n, time.monotonic()))
@@ -255,10 +399,25 @@ class BusEvaluator:
                 log.warning("%d roll-out(s) of batch %d passed their deadline; sending them again",
                             self.dispatcher.counts["redispatched"] - before, self.batch)
             if self.dispatcher.outstanding and not self.dispatcher.usable():
+                other = self.dispatcher.incompatible()
                 if waiting_since is None:
                     waiting_since = now
-                    log.warning("no rollout worker alive; waiting up to %.0f s", self.config.no_worker_timeout)
+                    log.warning("no rollout worker of this run's numeric class alive; waiting up to %.0f s",
+                                self.config.no_worker_timeout)
                     self.publish_status(state="waiting_for_workers", message="no rollout worker alive")
+                elif other and not self.dispatcher.unannounced() \
+                        and now - waiting_since > min(self.config.incompatible_timeout, self.config.no_worker_timeout):
+                    classes: dict[str, list[str]] = {}
+                    for worker, cls in other.items():
+                        classes.setdefault(cls or "none announced", []).append(worker)
+                    seen = "; ".join(f"{cls} ({len(ws)}: {', '.join(ws[:3])}{', ...' if len(ws) > 3 else ''})"
+                                     for cls, ws in sorted(classes.items()))
+                    msg = (f"no rollout worker of this run's numeric class {self.dispatcher.run_class} is alive; "
+                           f"{len(other)} worker(s) of other classes are: {seen}. Start workers of the run's class, "
+                           "or run `skillbus checker --id ID` on a trusted machine of theirs and learn with "
+                           "--checker ID (docs/security.md)")
+                    self.publish_status(state="failed", message=msg[:1000])
+                    raise IncompatibleWorkersError(msg)
                 elif now - waiting_since > self.config.no_worker_timeout:
                     msg = (f"no rollout worker alive for {self.config.no_worker_timeout:.0f} s; start one with "
                            "`skillbus worker --connect <router endpoint>`")
@@ -270,6 +429,7 @@ class BusEvaluator:
                 self.publish_status(state="running", message="")
             if now - self._last_status > self.config.status_interval:
                 self.publish_status()
+                self._tally.flush()
             deadline = self.dispatcher.next_deadline()
             timeout = 0.2 if deadline is None else min(0.2, max(0.0, deadline - now))
             try:
@@ -321,35 +481,45 @@ class BusEvaluator:
                     log.info("worker %s is gone (nothing of this batch in flight there)", worker)
                 self._apply(actions)
             return
+        if tag == "hello":  # the checker's class (set before the first batch: _set_run_class)
+            return
         if tag == "reference":
-            index, r = payload
-            if int(key) == self.batch:
-                self._apply(d.on_reference(index, fingerprint(r), r, now))
+            batch, index = key
+            if batch == self.batch:
+                self._apply(d.on_reference(index, fingerprint(payload), payload, now))
+                self._tell_spoofed()
             return
         if tag == "check_failed":
-            raise RolloutFailedError(f"the learner's check of roll-out {key} failed: {payload}")
+            if key is None:
+                raise RolloutFailedError(f"the learner's checker failed: {payload}")
+            batch, index = key
+            if batch == self.batch:
+                self._apply(d.on_reference_failed(index, payload, now))
+            return
         if tag == "credit":
             try:
                 credit = decode(payload, Credit)
             except MessageError as exc:
                 d.counts["rejected"] += 1
-                log.error("rejected a credit on %s: %s", key, exc)
+                self._tally("rejected credits", logging.ERROR, "rejected a credit on %s: %s", key, exc)
                 return
             if credit.worker_id != keys.last(key):
                 d.counts["rejected"] += 1
-                log.error("rejected a credit on %s naming worker %s", key, credit.worker_id)
+                self._tally("rejected credits", logging.ERROR, "rejected a credit on %s naming worker %s", key,
+                            credit.worker_id)
                 return
-            self._apply(d.on_credit(credit.worker_id, credit.slots, credit.queued, now))
+            self._apply(d.on_credit(credit.worker_id, credit.slots, credit.queued, now, credit.numeric_class))
+            self._tell_incompatible()
             return
         try:
             result = decode(payload, Result)
         except MessageError as exc:
             d.counts["rejected"] += 1
-            log.error("rejected a result on %s: %s", key, exc)
+            self._tally("rejected results", logging.ERROR, "rejected a result on %s: %s", key, exc)
             return
         if result.run_id != self.run_id:
             d.counts["rejected"] += 1
-            log.error("rejected a result for run %s on %s", result.run_id, key)
+            self._tally("rejected results", logging.ERROR, "rejected a result for run %s on %s", result.run_id, key)
             return
         ok, error = result.ok, result.error
         problem = ""
@@ -357,18 +527,22 @@ class BusEvaluator:
                    or result.via_point_error.shape != (len(self.task.via_points), N_JOINTS)):
             problem = (f"result has per_step {result.per_step.shape} and via_point_error "
                        f"{result.via_point_error.shape}, expected ({self.task.n_steps},) and "
-                       f"({len(self.task.via_points)}, 6)")
+                       f"({len(self.task.via_points)}, {N_JOINTS})")
         elif ok and result.execution is None and result.batch == self.batch \
                 and 0 <= result.index < len(self._keep) and self._keep[result.index]:
             problem = "result without the execution asked for"
         if problem:  # not an answer to the job (forged or broken): refused, the deadline re-sends
             d.counts["rejected"] += 1
-            log.error("rejected result %d/%d from %s: %s", result.batch, result.index, result.worker_id, problem)
+            self._tally("rejected results", logging.ERROR, "rejected a result %d/%d under worker id %s: %s",
+                        result.batch, result.index, result.worker_id, problem)
             return
-        if not ok:
-            log.error("roll-out %d/%d failed on %s: %s", result.batch, result.index, result.worker_id, error)
+        if not ok:  # anyone may put one under any id: believed only if the learner's own roll-out fails too
+            self._tally("error results", logging.WARNING,
+                        "an error result for roll-out %d/%d under worker id %s (believed only if the learner's own "
+                        "roll-out fails too): %s", result.batch, result.index, result.worker_id, error[:300])
         rolled = from_message(result) if ok else None
         fp = fingerprint(rolled) if rolled is not None else ""
         actions = d.on_result(result.worker_id, result.batch, result.index, result.attempt, ok, error, fp,
                               rolled, now, result.rollout_seconds, result.held_seconds)
         self._apply(actions)
+        self._tell_spoofed()

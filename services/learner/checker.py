@@ -1,34 +1,51 @@
-"""The learner's reference roll-outs for trust checks, in a process of their own.
+"""The run's reference roll-outs: trust checks, corroborated errors, and its numeric class.
 
 The dispatcher checks a worker's result by rolling the same weights out where it is
-trusted (skillbus.dispatch, rule 8). That roll-out used to run on a thread of the
-learner's process, and a roll-out is a Python loop over PyBullet calls that holds the
-GIL: while a check ran, every result and job the learner handled waited for the GIL
-(Python hands it over every 5 ms), the workers' queues ran dry, and a 20-update run on
-2 workers fell from 1.97x to 1.20x in-process (benchmarks/bus_learning.py, 2026-12-18).
-So the checks run in a child process, started with the spawn method (PyBullet does not
-survive fork) the first time one is needed, with its own simulator. The child inherits
-the pinned floating point of the parent's environment (skillbus.fpenv) and parses the
-task from the same source, so its roll-outs are the learner's own, bit for bit.
+trusted (skillbus.dispatch, rules 7 and 8), and a run's numeric class is that checker's
+(rule 10): only workers of that class get its jobs. Two checkers, one interface:
 
-One check runs at a time, as the dispatcher asks for them; a thread of the learner waits
-on the child's pipe (outside the GIL) and hands each answer to the evaluator's inbox.
+- :class:`ReferenceChecker`, the default: a child process of the learner. A roll-out is
+  a Python loop over PyBullet calls that holds the GIL, so on a thread of the learner it
+  starved the dispatch (a 20-update run on 2 workers fell from 1.97x to 1.20x in-process,
+  docs/benchmarks.md). The child is started at its own module entry
+  (``python -m skillbus_learner.checker``), never by multiprocessing's spawn, which
+  re-imports the user's main module: a script that imported numpy before skillbus would
+  then load numpy unpinned in the child too, and every honest worker would fail its
+  checks. Its entry imports skillbus first, and it inherits the pinned environment
+  (skillbus.fpenv sets it even in a learner that is itself past pinning). It parses the
+  task from the same source, so its roll-outs are those of its class, bit for bit.
+- :class:`RemoteChecker`: ``skillbus checker`` on a trusted machine of another class
+  (an ARM server, a CPU without AVX2), reached over the bus: the run's class is then
+  that machine's, and workers of that class can serve the run (docs/security.md).
+
+Both answer on the evaluator's inbox with ``("hello", None, info)`` once the class is
+known, ``("reference", (batch, index), RolloutResult)`` for a check, and
+``("check_failed", (batch, index) or None, message)`` when a reference fails or the
+checker is gone (every check asked then and later fails: none is left unanswered).
 """
 
 from __future__ import annotations
 
+import argparse
 import logging
-import multiprocessing as mp
 import os
 import queue
+import socket
+import subprocess
+import sys
 import threading
+import time
+from multiprocessing.connection import Connection
 from typing import Any
 
-import skillbus  # noqa: F401  (pins the floating point before numpy loads, in the child too)
-from skillbus.rollout import rollout, simulator
+import skillbus  # noqa: F401  (pins the floating point before numpy loads: this is the child's entry too)
+from skillbus.messages import Credit, Job, MessageError, Result, decode, encode
+from skillbus.rollout import check_finite, from_message, rollout, simulator
 from skillbus.task import Task, TaskError, parse_served_task
+from skillbus.transport import keys, put, subscribe_liveliness_to_queue, subscribe_to_queue
+from skillbus.ur5_model import N_JOINTS
 
-__all__ = ["CHECKER_NICE", "ReferenceChecker"]
+__all__ = ["CHECKER_NICE", "ReferenceChecker", "RemoteChecker"]
 
 #: How much the checker process yields to workers on the learner's machine (os.nice).
 #: A held result waits for its check at the end of a batch, when the workers wait for
@@ -40,58 +57,143 @@ CHECKER_NICE = 10
 log = logging.getLogger("skillbus.learner")
 
 
-def _child(conn, source: str, profile: str | None, digest: str, nice: int = 0) -> None:
-    """The child's loop: (batch, index, weights, keep) in, ("reference", batch, (index, result)) out."""
-    if nice > 0:
+# ------------------------------------------------------------------ the child process
+def _child_main(argv: list[str] | None = None) -> int:
+    """``python -m skillbus_learner.checker --fd N``: the child's loop.
+
+    In: ``(source, profile, digest, warm)`` once, then ``(batch, index, weights, keep)``
+    per check (None: stop). Out: ``("hello", None, describe())`` once the task is
+    parsed, ``("ready", None, None)`` once the simulator is built (at once unless
+    ``warm``), then one ``("reference", (batch, index), result)`` or ``("check_failed",
+    (batch, index), message)`` per check.
+    """
+    parser = argparse.ArgumentParser(prog="python -m skillbus_learner.checker")
+    parser.add_argument("--fd", type=int, required=True, help="the learner's end of a socket pair")
+    parser.add_argument("--nice", type=int, default=0)
+    args = parser.parse_args(argv)
+    if args.nice > 0:
         try:
-            os.nice(nice)
+            os.nice(args.nice)
         except OSError:  # not allowed here: it runs at the learner's priority
             pass
+    conn = Connection(args.fd)
+    try:
+        source, profile, digest, warm = conn.recv()
+    except (EOFError, OSError):
+        return 0
+    from skillbus.fpenv import describe
+
     try:
         task = parse_served_task(source, digest, profile)
     except TaskError as exc:  # cannot happen unless parsing differs between processes
-        conn.send(("check_failed", "-", f"the learner's checker: {exc}"))
-        return
-    simulator(task.sim)  # built now (about 0.6 s), not when the first check is waited for
-    conn.send(("ready", "", None))
+        conn.send(("check_failed", None, f"the learner's checker: {exc}"))
+        return 1
+    conn.send(("hello", None, describe()))
+    if warm:
+        simulator(task.sim)  # built now (about 0.6 s), not when the first check is waited for
+    conn.send(("ready", None, None))
     while True:
         try:
             item = conn.recv()
         except (EOFError, OSError):  # the learner is gone
-            return
+            return 0
         if item is None:
-            return
+            return 0
         batch, index, weights, keep = item
         try:
             r = rollout(task, weights, keep_execution=keep)
-        except Exception as exc:  # a reference that fails is a bug: the learner fails the run with it
-            conn.send(("check_failed", f"{batch}/{index}", f"{type(exc).__name__}: {exc}"))
+            check_finite(r)  # the worker's rule for an error result (docs/protocol.md)
+        except Exception as exc:  # the learner's own roll-out fails: the run fails with it
+            conn.send(("check_failed", (batch, index), f"{type(exc).__name__}: {exc}"))
             continue
-        conn.send(("reference", str(batch), (index, r)))
+        conn.send(("reference", (batch, index), r))
 
 
-class ReferenceChecker:
-    """Roll-outs of ``task`` computed in a spawned child; answers go to ``inbox``.
+class _Checker:
+    """What both checkers share: the class handshake, and failing every check once gone."""
 
-    The child starts with :meth:`start` (or the first :meth:`check`) and builds its
-    simulator at once, so that it is ready when the first result needs its check.
+    kind = ""
 
-    Events put on the inbox, in the evaluator's ``(tag, key, payload)`` form:
-    ``("reference", str(batch), (index, RolloutResult))`` and, if a reference fails or
-    the child dies, ``("check_failed", "batch/index", message)``.
-    """
-
-    def __init__(self, task: Task, inbox: queue.Queue, nice: int = CHECKER_NICE) -> None:
-        self.task = task
+    def __init__(self, inbox: queue.Queue) -> None:
         self.inbox = inbox
-        self.nice = nice
-        self._requests: queue.Queue = queue.Queue()
-        self._thread: threading.Thread | None = None
-        self._process: Any = None
+        self.info: dict | None = None  # the checker's skillbus.fpenv.describe(), once known
+        self._hello = threading.Event()
         self._ready = threading.Event()
         self._settled = threading.Event()  # ready, or dead
         self._lock = threading.Lock()
-        self._dead: str | None = None  # why the child is gone, once it is
+        self._dead: str | None = None  # why the checker is gone, once it is
+
+    @property
+    def numeric_class(self) -> str | None:
+        return None if self.info is None else self.info.get("numeric_class")
+
+    def start(self) -> None:
+        raise NotImplementedError
+
+    def wait_class(self, timeout: float) -> str | None:
+        """Start the checker and wait until its numeric class is known (None: it died or
+        ``timeout`` passed; :attr:`dead` says which)."""
+        self.start()
+        deadline = time.monotonic() + timeout
+        while not self._hello.is_set() and self._dead is None and time.monotonic() < deadline:
+            self._hello.wait(0.05)
+        return self.numeric_class
+
+    def wait_ready(self, timeout: float) -> bool:
+        """Start the checker and wait until it can check; True if it can, False if it died
+        first or ``timeout`` passed."""
+        self.start()
+        self._settled.wait(timeout)
+        return self._ready.is_set()
+
+    @property
+    def dead(self) -> str | None:
+        return self._dead
+
+    def _set_hello(self, info: dict) -> None:
+        self.info = info
+        self._hello.set()
+        self.inbox.put(("hello", None, info))
+
+    def _fail_all(self, message: str, pending: list[tuple[int, int]]) -> None:
+        """The checker is gone: fail the checks in flight, now and later."""
+        with self._lock:
+            if self._dead is None:
+                self._dead = message
+            self._settled.set()
+        for key in pending:
+            self.inbox.put(("check_failed", key, message))
+
+
+class ReferenceChecker(_Checker):
+    """Roll-outs of ``task`` computed in a child process; answers go to ``inbox``.
+
+    The child starts with :meth:`start` (or the first :meth:`check`, or
+    :meth:`wait_class`); with ``warm`` it builds its simulator at once, so that it is
+    ready by the time the first result needs its check. ``env``: variables set for the
+    child (tests make a checker of another numeric class with it).
+    """
+
+    kind = "local"
+
+    def __init__(self, task: Task, inbox: queue.Queue, nice: int = CHECKER_NICE, warm: bool = True,
+                 env: dict[str, str] | None = None) -> None:
+        super().__init__(inbox)
+        self.task = task
+        self.nice = nice
+        self.warm = warm
+        self.env = env or {}  # variables set for the child on top of this process's
+        self._requests: queue.Queue = queue.Queue()
+        self._thread: threading.Thread | None = None
+        self._process: subprocess.Popen | None = None
+
+    @property
+    def pid(self) -> int | None:
+        return None if self._process is None else self._process.pid
+
+    @property
+    def alive(self) -> bool:
+        return self._process is not None and self._process.poll() is None
 
     def check(self, batch: int, index: int, weights, keep: bool) -> None:
         """Ask for the reference roll-out of ``weights`` (answered on the inbox)."""
@@ -101,37 +203,42 @@ class ReferenceChecker:
                 self._requests.put((batch, index, weights, keep))
                 return
         # The child is gone: say so again, never leave a check unanswered.
-        self.inbox.put(("check_failed", f"{batch}/{index}", self._dead))
+        self.inbox.put(("check_failed", (batch, index), self._dead))
 
     def start(self) -> None:
         """Start the child (once)."""
         if self._thread is not None:
             return
-        ctx = mp.get_context("spawn")
-        ours, theirs = ctx.Pipe()
-        self._process = ctx.Process(target=_child, name="skillbus-checker", daemon=True,
-                                    args=(theirs, self.task.source, self.task.profile_override, self.task.digest(),
-                                          self.nice))
-        self._process.start()
-        theirs.close()
-        self._thread = threading.Thread(target=self._relay, args=(ours,), daemon=True)
+        ours, theirs = socket.socketpair()
+        try:
+            self._process = subprocess.Popen(
+                [sys.executable, "-m", "skillbus_learner.checker", "--fd", str(theirs.fileno()),
+                 "--nice", str(self.nice)],
+                pass_fds=(theirs.fileno(),), stdin=subprocess.DEVNULL, env={**os.environ, **self.env})
+        finally:
+            theirs.close()
+        conn = Connection(ours.detach())
+        conn.send((self.task.source, self.task.profile_override, self.task.digest(), self.warm))
+        self._thread = threading.Thread(target=self._relay, args=(conn,), name="skillbus-checker-relay", daemon=True)
         self._thread.start()
 
-    def wait_ready(self, timeout: float) -> bool:
-        """Start the child and wait until it can check (its simulator built); True if it can,
-        False if it died first or ``timeout`` passed."""
-        self.start()
-        self._settled.wait(timeout)
-        return self._ready.is_set()
+    def _exit_code(self) -> int | None:
+        assert self._process is not None
+        try:
+            return self._process.wait(timeout=1.0)  # reaped, so that its exit code is known
+        except subprocess.TimeoutExpired:
+            return None
 
-    def _relay(self, conn) -> None:
+    def _relay(self, conn: Connection) -> None:
         """Send one request, wait for its answer (the GIL is free meanwhile), repeat."""
         item = None
         try:
             hello = conn.recv()
-            if hello[0] != "ready":  # ("check_failed", "-", why): the child could not start
+            if hello[0] != "hello":  # ("check_failed", None, why): the child could not start
                 self._fail(None, hello[2])
                 return
+            self._set_hello(hello[2])
+            conn.recv()  # ("ready", None, None): its simulator is built
             self._ready.set()
             self._settled.set()
             while True:
@@ -143,34 +250,154 @@ class ReferenceChecker:
                 self.inbox.put(conn.recv())
         except (EOFError, OSError) as exc:
             if item is not None or not self._ready.is_set():
-                self._process.join(timeout=1.0)  # reaped, so that its exit code is known
-                self._fail(item, f"the learner's checker process ended (exit code {self._process.exitcode}): "
+                self._fail(item, f"the learner's checker process ended (exit code {self._exit_code()}): "
                                  f"{type(exc).__name__}")
         finally:
             conn.close()
 
-    def _fail(self, item, message: str) -> None:
-        """The child is gone: fail the check in flight and every one asked for, now and later."""
+    def _fail(self, item: Any, message: str) -> None:
+        pending = [] if item is None else [(item[0], item[1])]
         with self._lock:
-            self._dead = message
-            self._settled.set()
-            pending = [] if item is None else [item]
+            self._dead = self._dead or message
             while True:
                 try:
-                    pending.append(self._requests.get_nowait())
+                    request = self._requests.get_nowait()
                 except queue.Empty:
                     break
-        for request in pending:  # (none, if it died before any was asked: check() answers later ones)
-            if request is not None:
-                self.inbox.put(("check_failed", f"{request[0]}/{request[1]}", message))
+                if request is not None:
+                    pending.append((request[0], request[1]))
+        self._fail_all(message, pending)
 
     def close(self, timeout: float = 5.0) -> None:
-        if self._thread is None:
+        if self._thread is None or self._process is None:
             return
         self._requests.put(None)  # after the check in flight, if any: it ends a roll-out first
         self._thread.join(timeout=timeout)
-        self._process.join(timeout=1.0)
-        if self._process.is_alive():
+        try:
+            self._process.wait(timeout=1.0)
+        except subprocess.TimeoutExpired:
             log.warning("the checker process did not stop; terminating it")
             self._process.terminate()
-            self._process.join(timeout=timeout)
+            try:
+                self._process.wait(timeout=timeout)
+            except subprocess.TimeoutExpired:
+                self._process.kill()
+                self._process.wait()
+
+
+class RemoteChecker(_Checker):
+    """Checks by ``skillbus checker --id CHECKER_ID`` over the bus; answers go to ``inbox``.
+
+    The checker announces its numeric class in its credits; each check is a job on
+    ``skillbus/check/<id>``, answered as a result on ``skillbus/reference/<run_id>`` under
+    the checker's id. Its answers are trusted as the learner's own: only the ``checker``
+    identity of the ACL may put there (docs/security.md). If its token goes, or a check
+    goes unanswered for ``check_timeout`` s, every check in flight and later fails.
+    """
+
+    kind = "remote"
+
+    def __init__(self, session, checker_id: str, task: Task, run_id: str, inbox: queue.Queue,
+                 check_timeout: float = 120.0) -> None:
+        super().__init__(inbox)
+        self.session = session
+        self.checker_id = checker_id
+        self.task = task
+        self.run_id = run_id
+        self.check_timeout = check_timeout
+        self._events: queue.Queue = queue.Queue()
+        self._pending: dict[tuple[int, int], tuple[int, float, bool]] = {}  # -> (attempt, sent at, keep)
+        self._sequence = 0
+        self._subs: list = []
+        self._thread: threading.Thread | None = None
+        self._stop = threading.Event()
+
+    def start(self) -> None:
+        if self._thread is not None:
+            return
+        self._subs = [
+            subscribe_to_queue(self.session, keys.reference(self.run_id), self._events, "reference"),
+            subscribe_to_queue(self.session, keys.checker_credit(self.checker_id), self._events, "credit"),
+            subscribe_liveliness_to_queue(self.session, keys.checker(self.checker_id), self._events, "alive"),
+        ]
+        self._thread = threading.Thread(target=self._serve, name="skillbus-remote-checker", daemon=True)
+        self._thread.start()
+
+    def check(self, batch: int, index: int, weights, keep: bool) -> None:
+        self.start()
+        with self._lock:
+            if self._dead is None:
+                self._sequence += 1
+                self._pending[(batch, index)] = (self._sequence, time.monotonic(), keep)
+                job = Job(self.run_id, batch, index, self._sequence, self.task.digest(), weights, keep)
+                put(self.session, keys.check(self.checker_id), encode(job))
+                return
+        self.inbox.put(("check_failed", (batch, index), self._dead))
+
+    def _gone(self, message: str) -> None:
+        with self._lock:
+            pending = sorted(self._pending)
+            self._pending.clear()
+        self._fail_all(message, pending)
+
+    def _serve(self) -> None:
+        while not self._stop.is_set():
+            try:
+                tag, key, payload = self._events.get(timeout=0.5)
+            except queue.Empty:
+                tag = ""
+            now = time.monotonic()
+            with self._lock:
+                late = [k for k, (_, sent, _) in self._pending.items() if now - sent > self.check_timeout]
+            if late:
+                self._gone(f"the run's checker {self.checker_id} did not answer a check within "
+                           f"{self.check_timeout:g} s")
+            if tag == "alive" and not payload and self._hello.is_set():
+                self._gone(f"the run's checker {self.checker_id} is gone (its liveliness token went)")
+            elif tag == "credit":
+                try:
+                    credit = decode(payload, Credit)
+                except MessageError as exc:
+                    log.warning("rejected a credit on %s: %s", key, exc)
+                    continue
+                if credit.worker_id == self.checker_id and credit.numeric_class and not self._hello.is_set():
+                    self._set_hello({"numeric_class": credit.numeric_class, "checker": self.checker_id})
+                    self._ready.set()
+                    self._settled.set()
+            elif tag == "reference":
+                self._answer(payload)
+
+    def _answer(self, payload: bytes) -> None:
+        try:
+            result = decode(payload, Result)
+        except MessageError as exc:
+            log.warning("rejected a reference on %s: %s", keys.reference(self.run_id), exc)
+            return
+        key = (result.batch, result.index)
+        with self._lock:
+            pending = self._pending.get(key)
+            if pending is None or result.worker_id != self.checker_id or result.attempt != pending[0]:
+                return  # not an answer to a check of ours (late, or not the checker's)
+            del self._pending[key]
+        if not result.ok:
+            self.inbox.put(("check_failed", key, f"the run's checker {self.checker_id}: {result.error}"))
+            return
+        if (result.per_step.shape != (self.task.n_steps,)
+                or result.via_point_error.shape != (len(self.task.via_points), N_JOINTS)
+                or (pending[2] and result.execution is None)):
+            self.inbox.put(("check_failed", key, f"the run's checker {self.checker_id} answered a malformed "
+                                                 f"result (per_step {result.per_step.shape})"))
+            return
+        self.inbox.put(("reference", key, from_message(result)))
+
+    def close(self, timeout: float = 5.0) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=timeout)
+        for s in self._subs:
+            s.undeclare()
+        self._subs = []
+
+
+if __name__ == "__main__":
+    sys.exit(_child_main())

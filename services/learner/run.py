@@ -12,7 +12,9 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import datetime as _dt
+import hashlib
 import json
+import logging
 import platform
 import sys
 from dataclasses import dataclass
@@ -31,6 +33,8 @@ from skillbus.task import Task, load_task
 from skillbus.transport import TransportConfig, add_transport_args, open_session, transport_from_args
 
 from .bus import BusConfig, BusEvaluator
+
+log = logging.getLogger("skillbus.learner")
 
 __all__ = ["LearnConfig", "add_arguments", "config_from_args", "run"]
 
@@ -104,6 +108,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                    help="share of a trusted worker's results checked afterwards")
     g.add_argument("--no-backup-tasks", action="store_true",
                    help="no duplicates of the slowest roll-outs on idle workers at a batch's end")
+    g.add_argument("--checker", metavar="ID", default=None,
+                   help="check results with `skillbus checker --id ID` (on a trusted machine of the workers' numeric "
+                        "class, which becomes the run's) instead of a checker process on this machine")
     add_transport_args(parser)
 
 
@@ -129,16 +136,29 @@ def config_from_args(args: argparse.Namespace) -> LearnConfig:
         transport=transport_from_args(args),
         bus=BusConfig(rollout_timeout=args.rollout_timeout, no_worker_timeout=args.no_worker_timeout,
                       verify_first=args.verify_first, verify_rate=args.verify_rate,
-                      backup_tasks=not args.no_backup_tasks),
+                      backup_tasks=not args.no_backup_tasks, checker=args.checker),
     )
+
+
+def run_id_of(out: Path) -> str:
+    """The run's id on the bus: its folder's name and a digest of the folder's absolute
+    path, so that two runs whose folders share a name (runs/a/x and runs/b/x) never share
+    an id, and a resumed run keeps its own."""
+    name = "".join(c if c.isalnum() or c in "-_." else "-" for c in Path(out).name)[:100] or "run"
+    digest = hashlib.blake2b(str(Path(out).resolve()).encode(), digest_size=4).hexdigest()
+    return f"{name}-{digest}"
 
 
 def _float_env() -> dict:
     """The kernels this learner computes with (skillbus.fpenv): a run is bit-identical on
-    machines whose entries agree."""
+    machines whose entries agree. Says so on stderr when this process is not pinned."""
     from skillbus.fpenv import describe
 
-    return describe()
+    env = describe()
+    if not env["pinned"]:
+        log.warning("this learner's own floating point is not pinned (%s): its updates are bit-identical only "
+                    "with learners of numeric class %s", env["note"], env["numeric_class"])
+    return env
 
 
 def _versions() -> dict[str, str]:
@@ -340,8 +360,9 @@ def run(cfg: LearnConfig) -> Path:
         # worker is sent the task: the solved task is the one the run learns (and resumes).
         task = _solve_cartesian(task, demos, writer)
         if cfg.distributed:
-            status = Status.initial(Path(out).name, task.name, cfg.algorithm, cfg.seed, max_updates)
-            evaluator = BusEvaluator(session, Path(out).name, task, cfg.bus, status)
+            run_id = run_id_of(Path(out))
+            status = Status.initial(run_id, task.name, cfg.algorithm, cfg.seed, max_updates)
+            evaluator = BusEvaluator(session, run_id, task, cfg.bus, status)
         if cfg.rerun:
             viz = _RunViz(cfg, task, Path(out), demos)
         if cfg.progress and cfg.algorithm != "conditioning":
@@ -377,6 +398,13 @@ def run(cfg: LearnConfig) -> Path:
             bus_stats["quarantined"] = evaluator.quarantined
             bus_stats["spoofed"] = evaluator.spoofed
             bus_stats["workers"] = evaluator.workers
+            bus_stats["run_id"] = evaluator.run_id
+            # One numeric class per run (skillbus.dispatch, rule 10): its checker's; the
+            # workers' own, and those of another class, which got no job.
+            bus_stats["numeric_class"] = evaluator.numeric_class
+            bus_stats["checker"] = evaluator.checker_info
+            bus_stats["worker_classes"] = evaluator.worker_classes
+            bus_stats["incompatible"] = evaluator.incompatible
     except BaseException as exc:
         failed = True
         writer.fail(f"{type(exc).__name__}: {exc}")

@@ -9,6 +9,11 @@ as the in-process learner. It keeps nothing that matters: a cache of loaded simu
 and of tasks fetched by digest. Killing it at any moment loses no roll-out: the learner
 sees its token vanish and sends its job to another worker.
 
+`skillbus checker` runs the same loop as a run's trusted reference on another key space
+(skillbus/check/<id> in, skillbus/reference/<run> out; skillbus_learner.checker): a
+learner started with ``--checker ID`` takes its numeric class as the run's, so that
+workers of that class, on machines unlike the learner's, can serve the run.
+
 ``-n N`` starts N worker processes with the spawn method (PyBullet does not survive a
 fork); they stop when the parent stops or dies. With ``--ready-file PATH`` each process
 tells the parent when it serves, and the parent writes PATH (skillbus.ready) once all N
@@ -34,13 +39,13 @@ from pathlib import Path
 from typing import Callable
 
 import msgpack
-import numpy as np
 
 from skillbus.errors import UsageError
 from skillbus.fpenv import describe as describe_float
+from skillbus.fpenv import numeric_class
 from skillbus.messages import LIMITS, Credit, Job, MessageError, Result, TaskBlob, decode, encode
 from skillbus.ready import ReadyFile, add_ready_file_arg
-from skillbus.rollout import rollout, to_message
+from skillbus.rollout import check_finite, rollout, to_message
 from skillbus.task import Task, TaskError, parse_served_task
 from skillbus.transport import (
     LARGE_MESSAGE_BYTES,
@@ -53,7 +58,8 @@ from skillbus.transport import (
     transport_from_args,
 )
 
-__all__ = ["WorkerConfig", "add_arguments", "config_from_args", "run", "serve"]
+__all__ = ["WorkerConfig", "Role", "WORKER", "CHECKER", "add_arguments", "config_from_args", "run", "serve",
+           "add_checker_arguments", "checker_config_from_args", "run_checker"]
 
 log = logging.getLogger("skillbus.worker")
 
@@ -64,6 +70,21 @@ MAX_BACKLOG = 64
 #: kept: at most 256 x 64 KiB = 16 MiB).
 ANSWERED_JOBS = 256
 ANSWER_BYTES = 64 * 1024
+
+
+@dataclass(frozen=True)
+class Role:
+    """The key space a serving process uses: a worker's, or a checker's."""
+
+    name: str
+    token: Callable[[str], str]
+    jobs: Callable[[str], str]
+    results: Callable[[str], str]
+    credit: Callable[[str], str]
+
+
+WORKER = Role("worker", keys.worker, keys.job, keys.result, keys.credit)
+CHECKER = Role("checker", keys.checker, keys.check, keys.reference, keys.checker_credit)
 
 
 @dataclass(frozen=True)
@@ -142,8 +163,9 @@ def _error_target(data: bytes) -> tuple[str, int, int, int] | None:
 
 class _Worker:
     def __init__(self, cfg: WorkerConfig, worker_id: str, stop: threading.Event,
-                 on_ready: Callable[[str], None] | None = None) -> None:
+                 on_ready: Callable[[str], None] | None = None, role: Role = WORKER) -> None:
         self.cfg = cfg
+        self.role = role
         self.worker_id = worker_id
         self.stop = stop
         self.on_ready = on_ready
@@ -163,18 +185,21 @@ class _Worker:
         session = open_session(self.cfg.transport)
         inbox: queue.Queue = queue.Queue()
         try:
-            token = session.liveliness().declare_token(keys.worker(self.worker_id))
+            self.numeric_class = numeric_class()  # announced in every credit (skillbus.fpenv)
+            token = session.liveliness().declare_token(self.role.token(self.worker_id))
             # Each job is stamped with its arrival, for the time it waits here (Result.held_seconds).
             sub = session.declare_subscriber(
-                keys.job(self.worker_id),
+                self.role.jobs(self.worker_id),
                 lambda sample: inbox.put_nowait((time.perf_counter(), sample.payload.to_bytes())))
             self.session = session
-            log.info("worker %s serving (pid %d)", self.worker_id, os.getpid())
+            log.info("%s %s serving (pid %d), numeric class %s", self.role.name, self.worker_id, os.getpid(),
+                     self.numeric_class)
             if self.on_ready is not None:
                 self.on_ready(self.worker_id)
             fp = describe_float()
-            if not fp["pinned"]:  # its results may differ from the learner's in the last bits: trust checks fail
-                log.warning("floating point not pinned (%s): results may differ from other machines'", fp["note"])
+            if not fp["pinned"]:  # only runs of its class use it (skillbus.dispatch, rule 10)
+                log.warning("floating point not pinned (%s): this %s serves only runs of its numeric class",
+                            fp["note"], self.role.name)
             self._credit(inbox)
             while not self.stop.is_set():
                 try:
@@ -197,8 +222,8 @@ class _Worker:
 
     def _credit(self, inbox: queue.Queue) -> None:
         # Capacity and load; the learners count their own jobs in flight (skillbus.dispatch).
-        credit = Credit(self.worker_id, self.cfg.slots, inbox.qsize(), self.served)
-        put(self.session, keys.credit(self.worker_id), encode(credit))
+        credit = Credit(self.worker_id, self.cfg.slots, inbox.qsize(), self.served, self.numeric_class)
+        put(self.session, self.role.credit(self.worker_id), encode(credit))
 
     def _handle(self, data: bytes, backlog: int = 0, arrived: float | None = None) -> None:
         try:
@@ -216,7 +241,7 @@ class _Worker:
             self.answered.move_to_end(job_id)
             self.duplicates += 1
             log.info("job %s/%d/%d/%d answered before; sending the same result", *job_id)
-            put(self.session, keys.result(job.run_id), answered)
+            put(self.session, self.role.results(job.run_id), answered)
             return
         if backlog > MAX_BACKLOG:  # a flood on our key: refuse, the learner sends it elsewhere
             self.errors += 1
@@ -233,10 +258,7 @@ class _Worker:
             held = 0.0 if arrived is None else max(0.0, started - arrived)
             r = rollout(task, job.weights, keep_execution=job.keep_execution)
             elapsed = time.perf_counter() - started
-            if not (np.all(np.isfinite(r.cost.per_step)) and all(np.isfinite(v) for v in r.cost.parts.values())
-                    and np.all(np.isfinite(r.cost.via_point_error))):
-                raise ValueError("the roll-out's cost is not finite (weights far outside any motion the UR5 can "
-                                 "make?); expected finite costs")
+            check_finite(r)
         except (MessageError, TaskError, ValueError, RuntimeError) as exc:
             self.errors += 1
             log.error("job %s/%d/%d failed: %s", job.run_id, job.batch, job.index, exc)
@@ -248,7 +270,7 @@ class _Worker:
         result = to_message(r, job.run_id, job.batch, job.index, job.attempt, self.worker_id,
                             rollout_seconds=elapsed, held_seconds=held)
         payload = encode(result)
-        put(self.session, keys.result(job.run_id), payload)
+        put(self.session, self.role.results(job.run_id), payload)
         self._remember(job_id, payload)
         self.served += 1
         if self.viz is not None:
@@ -266,7 +288,7 @@ class _Worker:
     def _reply_error(self, run_id: str, batch: int, index: int, attempt: int, error: str) -> None:
         msg = Result(run_id=run_id, batch=batch, index=index, attempt=attempt,
                      worker_id=self.worker_id, ok=False, error=error)
-        put(self.session, keys.result(run_id), encode(msg))
+        put(self.session, self.role.results(run_id), encode(msg))
 
     def _task(self, digest: str) -> Task:
         """The task of ``digest``: from the cache, or fetched once from its learner."""
@@ -296,11 +318,43 @@ class _Worker:
 
 
 def serve(cfg: WorkerConfig, worker_id: str | None = None, stop: threading.Event | None = None,
-          on_ready: Callable[[str], None] | None = None) -> None:
+          on_ready: Callable[[str], None] | None = None, role: Role = WORKER) -> None:
     """Serve roll-outs in this process until ``stop`` is set (or SIGINT/SIGTERM);
     ``on_ready(worker_id)`` is called once it serves."""
     stop = stop or threading.Event()
-    _Worker(cfg, worker_id or new_worker_id(), stop, on_ready).serve()
+    _Worker(cfg, worker_id or new_worker_id(), stop, on_ready, role).serve()
+
+
+# ------------------------------------------------------------------ skillbus checker
+def add_checker_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--id", dest="checker_id", default=None,
+                        help="the checker's id, which learners name with --checker ID (default: host-pid-random)")
+    parser.add_argument("--credit-interval", type=float, default=0.5, help="seconds between idle credits")
+    add_ready_file_arg(parser, "the checker serves (its check subscriber and liveliness token declared)")
+    add_transport_args(parser)
+
+
+def checker_config_from_args(args: argparse.Namespace) -> tuple[WorkerConfig, str]:
+    checker_id = args.checker_id or new_worker_id()
+    if not all(c.isalnum() or c in "-_." for c in checker_id) or not 1 <= len(checker_id) <= 128:
+        raise UsageError(f"--id is {checker_id!r}, expected 1-128 letters, digits, '-', '_' or '.'")
+    cfg = WorkerConfig(transport=transport_from_args(args), processes=1, credit_interval=args.credit_interval,
+                       log_level=args.log_level.upper(), slots=1, ready_file=args.ready_file)
+    return cfg, checker_id
+
+
+def run_checker(cfg: WorkerConfig, checker_id: str) -> int:
+    """`skillbus checker`: one process answering the checks of the learners that name it."""
+    stop = threading.Event()
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, lambda *_: stop.set())
+    ready = ReadyFile(cfg.ready_file)
+    try:
+        serve(cfg, checker_id, stop=stop, role=CHECKER,
+              on_ready=lambda cid: ready.write("checker", processes=1, workers=[{"id": cid, "pid": os.getpid()}]))
+    finally:
+        ready.remove()
+    return 0
 
 
 def _child(cfg: WorkerConfig, parent_pid: int, slot: int = 0, reports=None) -> None:

@@ -56,6 +56,12 @@ def _cmd_worker(args: argparse.Namespace) -> int:
     return run(config_from_args(args))
 
 
+def _cmd_checker(args: argparse.Namespace) -> int:
+    from skillbus_worker.worker import checker_config_from_args, run_checker
+
+    return run_checker(*checker_config_from_args(args))
+
+
 def _cmd_recorder(args: argparse.Namespace) -> int:
     from skillbus_recorder.recorder import config_from_args, run
 
@@ -139,6 +145,12 @@ def _worker_args(p: argparse.ArgumentParser) -> None:
     add_arguments(p)
 
 
+def _checker_args(p: argparse.ArgumentParser) -> None:
+    from skillbus_worker.worker import add_checker_arguments
+
+    add_checker_arguments(p)
+
+
 def _recorder_args(p: argparse.ArgumentParser) -> None:
     from skillbus_recorder.recorder import add_arguments
 
@@ -196,6 +208,8 @@ _COMMANDS: dict = {
     "check": ("validate a task file and check its poses on the UR5 model", _check_args, _cmd_check, {}),
     "router": ("run a Zenoh router (default tcp/127.0.0.1:7447)", _router_args, _cmd_router, {}),
     "worker": ("run rollout workers (default one per core)", _worker_args, _cmd_worker, {}),
+    "checker": ("run a trusted reference for runs on workers of this machine's numeric class "
+                "(learners name it with --checker ID)", _checker_args, _cmd_checker, {}),
     "learner": ("learn with roll-outs on the bus (= learn --distributed)", _learn_args, _cmd_learn,
                 {"distributed": True}),
     "recorder": ("run the demonstration recorder (SQLite store on the bus)", _recorder_args, _cmd_recorder, {}),

@@ -7,9 +7,12 @@ messages, and tests drive the same machine with a fake clock.
 
 The rules, each tested in tests/test_dispatch.py:
 
-1. **Liveliness.** A worker is alive from its liveliness token (or a credit) until its
-   token goes. A worker whose token went stays gone: a credit that arrives after that
-   (sent before, delivered late) does not revive it; only a new token does.
+1. **Liveliness.** A worker is alive from its liveliness token until its token goes,
+   and only then: a credit alone never makes a worker (anyone may put a credit under
+   any id; a token is the router's word that a session holds it). A credit that comes
+   before its token (the two travel apart) is kept, for a bounded number of ids, until
+   the token comes; one that comes after the token went (sent before, delivered late)
+   does not revive it; only a new token does.
 2. **Credits are capacities, the learner's count is authoritative.** A credit says how
    many roll-outs the worker runs or holds at once (``slots``) and how many it holds now
    over all learners (``queued``). The dispatcher counts itself the jobs it has in
@@ -47,8 +50,14 @@ The rules, each tested in tests/test_dispatch.py:
 7. **Acceptance.** A result counts only for the current batch, from the worker the
    (index, attempt) was sent to, not quarantined; anything else is counted (rejected
    or duplicate) and ignored. An error result (including a non-finite cost, which the
-   worker reports as an error) is retried; after ``max_attempts`` errors of one roll-out
-   the run fails naming it.
+   worker reports as an error) is retried, at most ``max_attempts`` times. Anyone who
+   may put results can forge one under an honest worker's id, so with
+   ``corroborate_errors`` (the learner's setting) an error is believed only when the
+   learner's own roll-out fails too: the first error of a roll-out asks for its
+   reference (``Verify``); if the reference fails (:meth:`Dispatcher.on_reference_failed`)
+   the run fails naming both, and if it succeeds the roll-out takes it and the error
+   counts as spoofed (``spoofed``, kind ``error``), as it does when a worker's result for
+   it is accepted first. Without it, ``max_attempts`` errors of one roll-out fail the run.
 8. **Trust by determinism.** A roll-out is a pure function of (task, weights), so a
    result can be checked by computing it again elsewhere (``Verify`` action: the
    adapter rolls it out in the learner's checker process and reports its fingerprint). A
@@ -63,6 +72,12 @@ The rules, each tested in tests/test_dispatch.py:
    roll-out itself takes the reference's result.
 9. **Workers of equal standing share the work**; quarantined or gone workers get none.
    With no usable worker the adapter waits (and fails after its own timeout).
+10. **One numeric class per run.** Roll-outs are bit-identical only between processes of
+    one numeric class (skillbus.fpenv), and a run's class is its checker's
+    (:meth:`Dispatcher.set_run_class`). A worker of another class is not a liar: it gets no
+    job of the run and is listed by :meth:`Dispatcher.incompatible`; one whose class is
+    not known yet (no credit) gets none either. Until the run's class is set, every
+    class is accepted (the dispatcher alone, as in its tests).
 
 What the dispatcher guarantees: the results it returns are the ones a correct worker
 computes (for a worker that lies consistently, always; for one that lies only
@@ -114,6 +129,8 @@ class DispatchConfig:
         A worker with no result measured for this long (s) is tried again (rule 4).
     backup_tasks : bool
         Let idle workers run duplicates of the slowest outstanding roll-outs.
+    corroborate_errors : bool
+        Believe an error result only when the learner's own roll-out fails too (rule 7).
     seed : int
         Keys which results are spot-checked (not the results themselves). Keep it from
         the workers, or they can tell which of their answers will be checked: the
@@ -127,6 +144,7 @@ class DispatchConfig:
     max_window: int = 16
     probe_interval: float = 10.0
     backup_tasks: bool = True
+    corroborate_errors: bool = False
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -183,7 +201,8 @@ class Quarantine:
 class WorkerStats:
     """What the dispatcher knows of one worker."""
 
-    alive: bool = True
+    alive: bool = True  # its liveliness token is there
+    numeric_class: str | None = None  # from its credits; None before the first
     slots: int = 1
     queued: int = 0
     in_flight: set = field(default_factory=set)  # {(batch, index, attempt)} sent, no result yet
@@ -247,6 +266,7 @@ class _Held:
 
 
 _SAMPLES = 7  # measurements per estimate (their median)
+_UNANNOUNCED = 1024  # credits kept for ids without a token yet (rule 1): the newest of so many ids
 _SAMPLES_TO_PROVE = 3  # measurements before a worker's estimates are believed
 
 
@@ -270,9 +290,13 @@ class Dispatcher:
         self.gone: set[str] = set()
         self.quarantined: list[dict] = []
         self.spoofed: list[dict] = []  # evidence of sessions answering under another worker's id
+        self.run_class: str | None = None  # rule 10; None: any class
         # Counters over the run.
         self.counts = {"redispatched": 0, "duplicates": 0, "rejected": 0, "backups": 0, "backup_wins": 0,
-                       "verified": 0, "verify_mismatches": 0, "discarded": 0}
+                       "verified": 0, "verify_mismatches": 0, "discarded": 0, "errors": 0,
+                       "errors_spoofed": 0, "credits_without_token": 0}
+        self._unannounced: dict[str, tuple[int, int, str]] = {}  # id -> its credit, until its token (rule 1)
+        self._claims: dict[int, list[dict]] = {}  # index -> error results not corroborated yet (rule 7)
         self.batch: int | None = None
         self._n = 0
         self._results: list[Any] = []
@@ -300,6 +324,9 @@ class Dispatcher:
         self.gone.discard(worker)
         stats = self.workers.setdefault(worker, WorkerStats())
         stats.alive = True
+        early = self._unannounced.pop(worker, None)
+        if early is not None:  # its credit came first
+            stats.slots, stats.queued, stats.numeric_class = early
         return self._dispatch(now)
 
     def on_gone(self, worker: str, now: float) -> list:
@@ -312,24 +339,52 @@ class Dispatcher:
         self._take_back(stats)
         return self._dispatch(now)
 
-    def on_credit(self, worker: str, slots: int, queued: int, now: float) -> list:
-        """A credit: the worker's capacity and load, never the learner's in-flight count."""
-        if worker in self.gone:
-            return []  # sent before its token vanished, delivered after: it is dead
-        known = worker in self.workers and self.workers[worker].alive
-        stats = self.workers.setdefault(worker, WorkerStats())
+    def on_credit(self, worker: str, slots: int, queued: int, now: float, numeric_class: str = "") -> list:
+        """A credit: the worker's capacity, load and numeric class, never the learner's
+        in-flight count; without the worker's token, it makes no worker (rule 1)."""
         slots = max(1, int(slots))
-        changed = not known or stats.slots != slots
-        stats.alive = True
+        stats = self.workers.get(worker)
+        if stats is None or not stats.alive:
+            if worker not in self.gone:  # a token may still come: keep the newest credits of a bounded set
+                self.counts["credits_without_token"] += 1
+                self._unannounced.pop(worker, None)
+                self._unannounced[worker] = (slots, int(queued), numeric_class)
+                while len(self._unannounced) > _UNANNOUNCED:
+                    del self._unannounced[next(iter(self._unannounced))]
+            return []  # sent before its token vanished and delivered after, or a ghost
+        changed = stats.slots != slots or stats.numeric_class != numeric_class
         stats.slots = slots
         stats.queued = int(queued)
-        # Only a new worker or a new capacity can change what to send (the learner counts
-        # its own jobs in flight): most credits, one per roll-out, cost no dispatch.
+        stats.numeric_class = numeric_class
+        # Only a new capacity or class can change what to send (the learner counts its own
+        # jobs in flight): most credits, one per roll-out, cost no dispatch.
         return self._dispatch(now) if changed else []
 
+    def set_run_class(self, numeric_class: str, now: float) -> list:
+        """The run's numeric class (its checker's): only its workers get jobs (rule 10)."""
+        self.run_class = numeric_class
+        return self._dispatch(now)
+
+    def _compatible(self, stats: WorkerStats) -> bool:
+        return self.run_class is None or stats.numeric_class == self.run_class
+
     def usable(self) -> list[str]:
-        """Workers that may get work: alive and not quarantined."""
-        return [w for w, s in self.workers.items() if s.alive and not s.quarantined]
+        """Workers that may get work: alive, not quarantined, of the run's class."""
+        return [w for w, s in self.workers.items() if s.alive and not s.quarantined and self._compatible(s)]
+
+    def incompatible(self) -> dict[str, str]:
+        """Live workers of another numeric class than the run's: id -> its class ("" if it
+        announces none)."""
+        if self.run_class is None:
+            return {}
+        return {w: s.numeric_class for w, s in sorted(self.workers.items())
+                if s.alive and s.numeric_class is not None and s.numeric_class != self.run_class}
+
+    def unannounced(self) -> list[str]:
+        """Live workers whose class is not known yet (no credit since their token)."""
+        if self.run_class is None:
+            return []
+        return sorted(w for w, s in self.workers.items() if s.alive and s.numeric_class is None)
 
     # -------------------------------------------------------------- batches
     def start_batch(self, batch: int, n: int, now: float) -> list:
@@ -352,6 +407,7 @@ class Dispatcher:
         self._pending = []
         self._backup_keys.clear()
         self._eta.clear()
+        self._claims.clear()
         for stats in self.workers.values():  # earlier batches' jobs still occupy their workers a while
             for key in stats.in_flight:
                 stats.stale_until.setdefault(key, now + self.config.rollout_timeout)
@@ -420,6 +476,13 @@ class Dispatcher:
             return self._dispatch(now)
         if not ok:
             self._errors[index] += 1
+            self.counts["errors"] += 1
+            if self.config.corroborate_errors:  # believed only if the learner's own roll-out fails too
+                self._claims.setdefault(index, []).append({"worker": worker, "attempt": attempt, "error": error[:200]})
+                if self._errors[index] < self.config.max_attempts:
+                    self._again(key)  # an honest error (a worker's fault) is worked around meanwhile
+                asked = self._verify(index) if index not in self._reference else self._settle_claims(index)
+                return asked + self._dispatch(now)
             if self._errors[index] >= self.config.max_attempts:
                 return [Fail(f"roll-out {index} of batch {batch} failed {self._errors[index]} times, "
                              f"last on {worker}: {error}")]
@@ -448,9 +511,36 @@ class Dispatcher:
         if self.batch is None or not 0 <= index < self._n:
             return []
         self._reference[index] = (fingerprint, result)
-        return self._settle(index) + self._dispatch(now)
+        return self._settle(index) + self._settle_claims(index) + self._dispatch(now)
+
+    def on_reference_failed(self, index: int, message: str, now: float) -> list:
+        """The learner's own roll-out of ``index`` failed (or could not be computed): the run
+        cannot go on. Error results claimed for it are corroborated and named (rule 7)."""
+        claims = self._claims.get(index, [])
+        said = "; ".join(f"{c['worker']} (attempt {c['attempt']}): {c['error']}" for c in claims[:3])
+        also = f"; {len(claims)} error result(s) agree: {said}" if claims else ""
+        return [Fail(f"roll-out {index} of batch {self.batch} failed on the learner's own roll-out: {message}{also}")]
 
     # -------------------------------------------------------------- internals
+    def _settle_claims(self, index: int) -> list:
+        """The reference of ``index`` succeeded: error results claimed for it were not the
+        roll-out's (rule 7); it takes the reference unless a result was accepted."""
+        if index not in self._claims:
+            return []
+        if self._done[index]:
+            self._spoof_claims(index, "the result accepted")
+        elif index not in self._held:  # (a held result takes its check, and with it the claims)
+            self._accept(index, "reference", self._reference[index][1], backup=False)
+        return []
+
+    def _spoof_claims(self, index: int, contradicted_by: str) -> None:
+        """Error results for ``index`` that a successful roll-out contradicts: spoofed."""
+        for claim in self._claims.pop(index, []):
+            self.counts["errors_spoofed"] += 1
+            self.spoofed.append({"worker": claim["worker"], "batch": self.batch, "index": index,
+                                 "attempt": claim["attempt"], "kind": "error", "error": claim["error"],
+                                 "contradicted_by": contradicted_by})
+
     def _verify(self, index: int) -> list:
         """Ask for the reference of ``index`` once per batch (none if asked or known)."""
         if index in self._verifying or index in self._reference:
@@ -606,6 +696,8 @@ class Dispatcher:
                 key: tuple[int, str] | None = None) -> None:
         if key is not None:
             self._accepted_key[index] = key
+        if index in self._claims:
+            self._spoof_claims(index, "the learner's own roll-out" if worker == "reference" else f"{worker}'s result")
         self._done[index] = True
         self._results[index] = result
         self._accepted_from[index] = worker

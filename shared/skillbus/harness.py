@@ -34,12 +34,18 @@ from typing import Any, Sequence
 from .errors import SkillbusError
 from .ready import read_ready_file
 
-__all__ = ["Services", "ServiceError", "free_port", "stop_processes", "wait_ready_file", "wait_for_subscriber",
-           "wait_for_queryable"]
+__all__ = ["Services", "ServiceError", "OTHER_CLASS", "free_port", "stop_processes", "wait_ready_file",
+           "wait_for_subscriber", "wait_for_queryable"]
 
 
 class ServiceError(SkillbusError, RuntimeError):
     """A service did not come up: it exited, or did not serve within its timeout."""
+
+
+#: The environment of a process of another numeric class than a pinned one, on any x86-64
+#: machine with AVX2 (skillbus.fpenv): its machine's own kernels, and OpenBLAS's AVX ones,
+#: which sum in another order than the pinned Haswell kernels.
+OTHER_CLASS = {"SKILLBUS_NATIVE_FLOAT": "1", "OPENBLAS_CORETYPE": "Sandybridge"}
 
 
 def free_port() -> int:
@@ -224,17 +230,29 @@ class Services:
         return endpoint
 
     def worker(self, name: str, n: int = 1, log_level: str = "info", host: Any = None, extra: Sequence[str] = (),
-               timeout: float = 30.0) -> tuple[subprocess.Popen, Path]:
+               timeout: float = 30.0, env: dict | None = None) -> tuple[subprocess.Popen, Path]:
         """``n`` worker processes under one `skillbus worker -n n` (``extra``: more of its
         options), connected to the last router; returns once all ``n`` serve. ``host``: a
-        skillbus.wanlab Host to run it on (through the host's gateway to the router)."""
+        skillbus.wanlab Host to run it on (through the host's gateway to the router);
+        ``env``: variables set for it (:data:`OTHER_CLASS` makes a worker of another
+        numeric class)."""
         if self.endpoint is None:
             raise ServiceError("start a router first")
         endpoint, wrap = self.endpoint, ()
         if host is not None:
             endpoint, wrap = self.endpoint.replace("127.0.0.1", host.gateway), tuple(host.command([]))
         return self.start_service("worker", "-n", str(n), *extra, "--connect", endpoint, name=name,
-                                  what=f"worker {name} to serve", timeout=timeout, log_level=log_level, wrap=wrap)
+                                  what=f"worker {name} to serve", timeout=timeout, log_level=log_level, wrap=wrap,
+                                  env=env)
+
+    def checker(self, checker_id: str, name: str = "checker", log_level: str = "info", timeout: float = 30.0,
+                env: dict | None = None) -> tuple[subprocess.Popen, Path]:
+        """`skillbus checker --id checker_id`, connected to the last router; returns once it serves."""
+        if self.endpoint is None:
+            raise ServiceError("start a router first")
+        return self.start_service("checker", "--id", checker_id, "--connect", self.endpoint, name=name,
+                                  what=f"checker {checker_id} to serve", timeout=timeout, log_level=log_level,
+                                  env=env)
 
     def recorder(self, db: Path, *extra: str, name: str = "recorder", log_level: str = "info",
                  timeout: float = 30.0) -> tuple[subprocess.Popen, Path]:

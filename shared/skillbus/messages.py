@@ -65,6 +65,8 @@ LIMITS = Limits()
 
 _ID = re.compile(r"^[A-Za-z0-9_.\-]{1,128}$")
 _DIGEST = re.compile(r"^[0-9a-f]{64}$")
+#: A numeric class (skillbus.fpenv.numeric_class): printable, no spaces.
+_CLASS = re.compile(r"^[A-Za-z0-9_.:+/\-]{1,200}$")
 
 
 class MessageError(SkillbusError, ValueError):
@@ -151,7 +153,9 @@ class Credit:
     free slots here, which a learner cannot reconcile with jobs still on the wire).
     ``queued``: jobs it holds now, over all learners. ``served``: results it has sent
     since it started. A learner counts its own jobs in flight; a credit never overwrites
-    that count (skillbus.dispatch, rule 2).
+    that count (skillbus.dispatch, rule 2). ``numeric_class``: what decides its roll-outs'
+    last bits (skillbus.fpenv); a learner sends jobs only to workers of its run's class.
+    A credit alone never makes a worker alive: its liveliness token does (rule 1).
     """
 
     TYPE: ClassVar[str] = "credit"
@@ -159,15 +163,20 @@ class Credit:
     slots: int = 1
     queued: int = 0
     served: int = 0
+    numeric_class: str = ""  # skillbus.fpenv.numeric_class; "" (absent): not announced
 
     def to_wire(self) -> dict:
-        return {"worker_id": self.worker_id, "slots": self.slots, "queued": self.queued, "served": self.served}
+        d: dict = {"worker_id": self.worker_id, "slots": self.slots, "queued": self.queued, "served": self.served}
+        if self.numeric_class:
+            d["numeric_class"] = self.numeric_class
+        return d
 
     @classmethod
     def from_wire(cls, d: dict) -> "Credit":
         return cls(_str(d, "worker_id", _ID), _int(d, "slots", 0, 1024),
                    _int(d, "queued", 0, 1_000_000) if "queued" in d else 0,
-                   _int(d, "served", 0, 2**62) if "served" in d else 0)
+                   _int(d, "served", 0, 2**62) if "served" in d else 0,
+                   _str(d, "numeric_class", _CLASS) if "numeric_class" in d else "")
 
 
 @dataclass(frozen=True)
@@ -377,6 +386,11 @@ class Status:
     verified: int = 0
     backups: int = 0
     quarantined: tuple[str, ...] = ()
+    # Optional (absent before numeric classes): the run's class, the live workers of other
+    # classes (worker id, class), and answers under a worker's id that were not its own.
+    numeric_class: str = ""
+    incompatible: tuple[tuple[str, str], ...] = ()
+    spoofed: int = 0
 
     @classmethod
     def initial(cls, run_id: str, task: str, algorithm: str = "", seed: int = 0, max_updates: int = 0,
@@ -393,6 +407,7 @@ class Status:
     def to_wire(self) -> dict:
         d = {f.name: getattr(self, f.name) for f in fields(self)}
         d["quarantined"] = list(self.quarantined)
+        d["incompatible"] = [list(pair) for pair in self.incompatible]
         return d
 
     @classmethod
@@ -421,7 +436,21 @@ class Status:
             verified=_int(d, "verified") if "verified" in d else 0,
             backups=_int(d, "backups") if "backups" in d else 0,
             quarantined=_ids(d.get("quarantined", []), "quarantined"),
+            numeric_class=_str(d, "numeric_class") if "numeric_class" in d else "",
+            incompatible=_pairs(d.get("incompatible", []), "incompatible"),
+            spoofed=_int(d, "spoofed") if "spoofed" in d else 0,
         )
+
+
+def _pairs(value: Any, name: str) -> tuple[tuple[str, str], ...]:
+    """[[worker id, numeric class], ...]"""
+    if not isinstance(value, list) or len(value) > 1024:
+        raise MessageError(f"field '{name}' must be a list of at most 1024 [worker id, numeric class] pairs")
+    for v in value:
+        if not (isinstance(v, list) and len(v) == 2 and isinstance(v[0], str) and _ID.match(v[0])
+                and isinstance(v[1], str) and len(v[1]) <= 200):
+            raise MessageError(f"field '{name}' must hold [worker id, numeric class] pairs, got {str(v)[:80]}")
+    return tuple((v[0], v[1]) for v in value)
 
 
 def _ids(value: Any, name: str) -> tuple[str, ...]:

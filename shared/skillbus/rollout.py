@@ -27,7 +27,7 @@ from .ur5 import Execution, UR5Sim
 from .ur5_model import N_JOINTS
 
 __all__ = ["RolloutResult", "rollout", "commanded_trajectory", "simulator", "to_message", "from_message",
-           "fingerprint"]
+           "fingerprint", "check_finite"]
 
 _SIMULATORS: dict[SimConfig, UR5Sim] = {}
 
@@ -63,6 +63,15 @@ class RolloutResult:
     execution: Execution | None = None
     q_commanded: np.ndarray | None = None
     stop: ProtectiveStop | None = None
+
+
+def check_finite(r: RolloutResult) -> None:
+    """Raise ValueError unless every cost of ``r`` is finite: the rule by which a worker
+    answers with an error and the learner's checker fails a check (docs/protocol.md)."""
+    if not (np.all(np.isfinite(r.cost.per_step)) and all(np.isfinite(v) for v in r.cost.parts.values())
+            and np.all(np.isfinite(r.cost.via_point_error))):
+        raise ValueError("the roll-out's cost is not finite (weights far outside any motion the UR5 can "
+                         "make?); expected finite costs")
 
 
 def fingerprint(r: RolloutResult) -> str:

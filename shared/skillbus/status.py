@@ -67,8 +67,14 @@ def format_status(statuses: list[Status], workers: list[str], problems: list[str
             f"{s.rollouts} roll-outs at {s.rollouts_per_second:.1f}/s, {s.redispatched} re-dispatched, "
             f"{s.duplicates} duplicate(s), {s.rejected} rejected, {s.verified} checked, {s.backups} backup(s)"
             + (f", quarantined: {', '.join(s.quarantined)}" if s.quarantined else "")
+            + (f", {s.spoofed} spoofed answer(s)" if s.spoofed else "")
             + (f" - {s.message}" if s.message else "")
         )
+        if s.numeric_class:
+            lines.append(f"    numeric class {s.numeric_class}")
+        if s.incompatible:  # not faults: workers whose roll-outs differ in the last bits (skillbus.fpenv)
+            lines.append(f"    {len(s.incompatible)} worker(s) of another numeric class, given no jobs: "
+                         + ", ".join(f"{w} ({c or 'none announced'})" for w, c in s.incompatible))
     lines.append(f"{len(workers)} worker(s) alive")
     lines += [f"  {w}" for w in workers]
     lines += [f"problem: {p}" for p in problems]

@@ -20,6 +20,10 @@ Key expressions (all built here, nowhere else; docs/protocol.md):
     skillbus/result/<run_id>           worker -> learner: a roll-out's result
     skillbus/task/<digest>             queryable (learner): the task file of a digest
     skillbus/status/<run_id>           learner -> anyone: progress; also a queryable
+    skillbus/checker/<checker_id>      liveliness token of a `skillbus checker`
+    skillbus/checker-credit/<checker_id>   checker -> learners: its numeric class
+    skillbus/check/<checker_id>        learner -> checker: a roll-out to check
+    skillbus/reference/<run_id>        checker -> learner: a check's result
     skillbus/demos/{add,list,get,delete}   queryables (recorder): the demonstration store
     skillbus/demos/ingest              put (anyone -> recorder): store a demo upload
 """
@@ -236,6 +240,20 @@ class _Keys:
         return f"{PREFIX}/status/{run_id}"
 
     statuses = f"{PREFIX}/status/*"
+
+    def checker(self, checker_id: str) -> str:
+        return f"{PREFIX}/checker/{checker_id}"
+
+    checkers = f"{PREFIX}/checker/*"
+
+    def checker_credit(self, checker_id: str) -> str:
+        return f"{PREFIX}/checker-credit/{checker_id}"
+
+    def check(self, checker_id: str) -> str:
+        return f"{PREFIX}/check/{checker_id}"
+
+    def reference(self, run_id: str) -> str:
+        return f"{PREFIX}/reference/{run_id}"
 
     demos_add = f"{PREFIX}/demos/add"
     demos_list = f"{PREFIX}/demos/list"
