@@ -6,7 +6,7 @@
 #
 # Writes into DIR, readable by you only, and refuses to overwrite an existing set:
 #   credentials.txt          the router's "user:password" line per identity (learner, worker,
-#                            recorder, cli, robot), random passwords: router-acl.json5 reads
+#                            recorder, cli, robot, checker), random passwords: router-acl.json5 reads
 #                            it as deploy/zenoh/credentials.txt
 #   client-<identity>.json5  that identity's Zenoh client config: its user and password
 #                            (the roles of router-acl.json5) and the CA to check the router's
@@ -29,7 +29,7 @@ fi
 umask 077
 mkdir -p "$dir"
 : > "$dir/credentials.txt"
-for identity in learner worker recorder cli robot; do
+for identity in learner worker recorder cli robot checker; do
   password=$(openssl rand -hex 24)
   echo "$identity:$password" >> "$dir/credentials.txt"
   # The shipped example with this identity's password, and the TLS section of client-tls.json5.
@@ -46,4 +46,4 @@ CERT_DIR="$dir/certs" \
 EXTRA_DNS="skillbus-router skillbus-router.skillbus skillbus-router.skillbus.svc skillbus-router.skillbus.svc.cluster.local ${ROUTER_NAMES:-}" \
   "$here/zenoh/make-certs.sh" router 127.0.0.1 > /dev/null
 rm -f "$dir/certs/ca-cert.srl"
-echo "make-secrets.sh: wrote $dir (credentials.txt, client-{learner,worker,recorder,cli,robot}.json5, certs/)"
+echo "make-secrets.sh: wrote $dir (credentials.txt, client-{learner,worker,recorder,cli,robot,checker}.json5, certs/)"

@@ -564,8 +564,8 @@ def secrets_dir(tmp_path_factory):
 def test_make_secrets_writes_one_identity_per_role(secrets_dir):
     secrets = secrets_dir / "deploy" / "secrets"
     users = dict(line.split(":", 1) for line in (secrets / "credentials.txt").read_text().split())
-    assert set(users) == {"learner", "worker", "recorder", "cli", "robot"}
-    assert len(set(users.values())) == 5 and all(len(p) >= 32 for p in users.values())
+    assert set(users) == {"learner", "worker", "recorder", "cli", "robot", "checker"}
+    assert len(set(users.values())) == 6 and all(len(p) >= 32 for p in users.values())
     for user, password in users.items():
         conf = zenoh.Config.from_file(str(secrets / f"client-{user}.json5"))
         assert json.loads(conf.get_json("transport/auth/usrpwd/user")) == user

@@ -203,7 +203,7 @@ def test_no_worker_alive_fails_clearly_after_the_configured_time(services, tmp_p
     elapsed = time.monotonic() - started
     text = log.read_text()
     assert proc.returncode == 2
-    assert "no rollout worker alive; waiting up to 3 s" in text
+    assert "no rollout worker of this run's numeric class alive; waiting up to 3 s" in text
     assert "error: no rollout worker alive for 3 s" in text and "skillbus worker" in text
     assert elapsed >= 3
     assert json.loads((out / "run.json").read_text())["status"] == "failed"

@@ -47,7 +47,7 @@ pytestmark = pytest.mark.slow
 ZENOH_DIR = ROOT / "deploy" / "zenoh"
 ROUTER_ACL = ZENOH_DIR / "router-acl.json5"
 TASK = ROOT / "tasks" / "paper_5_1.toml"
-ROLES = ("learner", "worker", "recorder", "cli", "robot")  # the identities of router-acl.json5
+ROLES = ("learner", "worker", "recorder", "cli", "robot", "checker")  # the identities of router-acl.json5
 IDENTITIES = (*ROLES, "stranger")  # stranger: valid credentials, no role
 QUIET = 0.5  # s a denied message is given to show up after the marker
 DIGEST = "ab" * 32
@@ -294,19 +294,23 @@ def read_probe(bus: Bus, pattern: str, streams: list[tuple[str, str, str, str]])
     return {who for who, inbox in inboxes.items() if inbox.seen()}
 
 
-def token_probe(bus: Bus) -> set[str]:
-    """Every identity declares a worker token: whose does a learner see (subscriber), or a cli list?"""
+def token_probe(bus: Bus, key_of: Callable[[str], str] = keys.worker, pattern: str = keys.workers) -> set[str]:
+    """Every identity declares a worker token (or another kind): whose does a learner see
+    (subscriber), or a cli list (worker tokens)?"""
+    workers = key_of == keys.worker  # (bound methods: equal, not identical)
+    owner = "worker" if workers else "checker"
     watch = Inbox()
-    bus.keep(subscribe_liveliness_to_queue(bus.open("learner"), keys.workers, watch.queue, "alive"))
+    bus.keep(subscribe_liveliness_to_queue(bus.open("learner"), pattern, watch.queue, "alive"))
     for who in IDENTITIES:
-        bus.keep(bus.open(who).liveliness().declare_token(keys.worker(f"probe-{who}")))
-    bus.keep(bus.open("worker").liveliness().declare_token(keys.worker("marker")))
-    wait_for(lambda: watch.has(keys.worker("marker"), True), 10, "the marker token")
+        bus.keep(bus.open(who).liveliness().declare_token(key_of(f"probe-{who}")))
+    bus.keep(bus.open(owner).liveliness().declare_token(key_of("marker")))
+    wait_for(lambda: watch.has(key_of("marker"), True), 10, "the marker token")
     quiet()
-    listed = {str(r.ok.key_expr) for r in bus.open("cli").liveliness().get(keys.workers, timeout=2.0) if r.ok}
     watched = {key for _, key, alive in watch.seen() if alive}
-    assert watched == listed, "the learner's liveliness subscriber and the cli's liveliness query disagree"
-    return {who for who in IDENTITIES if keys.worker(f"probe-{who}") in watched}
+    if workers:
+        listed = {str(r.ok.key_expr) for r in bus.open("cli").liveliness().get(keys.workers, timeout=2.0) if r.ok}
+        assert watched == listed, "the learner's liveliness subscriber and the cli's liveliness query disagree"
+    return {who for who in IDENTITIES if key_of(f"probe-{who}") in watched}
 
 
 def list_workers_probe(bus: Bus) -> set[str]:
@@ -347,6 +351,9 @@ STREAMS = {  # (sender, key, receiver, receiver's pattern) as the services use t
     "status": ("learner", keys.status("run1"), "cli", keys.statuses),
     "upload": ("cli", keys.demos_ingest, "recorder", keys.demos_ingest),
     "robot": ("robot", robot_key("ur5"), "cli", "robot/**"),
+    "check": ("learner", keys.check("c1"), "checker", keys.check("c1")),
+    "reference": ("checker", keys.reference("run1"), "learner", keys.reference("run1")),
+    "checker credit": ("checker", keys.checker_credit("c1"), "learner", keys.checker_credit("c1")),
 }
 
 # action: (probe, the identities for which it takes effect; every other one is denied)
@@ -386,20 +393,29 @@ ACTIONS: dict[str, tuple[Callable[[Bus], set[str]], set[str]]] = {
     "read a robot stream": (lambda b: read_probe(b, "robot/**", [STREAMS["robot"]]), {"cli"}),
     "read skillbus/**": (lambda b: read_probe(b, "skillbus/**", [STREAMS[s] for s in ("job", "result", "credit",
                                                                                        "status", "upload")]), set()),
-    "fetch a task": (lambda b: query_probe(b, keys.task(DIGEST), "learner", "worker"), {"worker"}),
+    "fetch a task": (lambda b: query_probe(b, keys.task(DIGEST), "learner", "worker"), {"worker", "checker"}),
     "ask the statuses": (lambda b: query_probe(b, keys.status("run1"), "learner", "cli", keys.statuses), {"cli"}),
     "ask demos/list": (lambda b: query_probe(b, keys.demos_list, "recorder", "cli"), {"learner", "cli"}),
     "ask demos/get": (lambda b: query_probe(b, keys.demos_get, "recorder", "cli"), {"learner", "cli"}),
     "ask demos/add": (lambda b: query_probe(b, keys.demos_add, "recorder", "cli"), {"cli"}),
     "ask demos/delete": (lambda b: query_probe(b, keys.demos_delete, "recorder", "cli"), {"cli"}),
     "fetch a task with a querier": (lambda b: query_probe(b, keys.task(DIGEST), "learner", "worker", declared=True),
-                                    {"worker"}),
+                                    {"worker", "checker"}),
     "ask the statuses with a querier": (lambda b: query_probe(b, keys.status("run1"), "learner", "cli", keys.statuses,
                                                               declared=True), {"cli"}),
     "ask demos/get with a querier": (lambda b: query_probe(b, keys.demos_get, "recorder", "learner", declared=True),
                                      {"learner", "cli"}),
     "ask skillbus/**": (lambda b: query_probe(b, keys.task(DIGEST), "learner", "worker", "skillbus/**"), set()),
     "declare a worker token": (token_probe, {"worker"}),
+    # A learner's checker (--checker ID): only the checker identity may answer as the learner's own.
+    "put a check": (lambda b: put_probe(b, keys.check, "learner", "checker", "skillbus/check/*"), {"learner"}),
+    "put a reference": (lambda b: put_probe(b, keys.reference, "checker", "learner", "skillbus/reference/*"),
+                        {"checker"}),
+    "put a checker credit": (lambda b: put_probe(b, keys.checker_credit, "checker", "learner",
+                                                 "skillbus/checker-credit/*"), {"checker"}),
+    "read checks": (lambda b: read_probe(b, "skillbus/check/*", [STREAMS["check"]]), {"checker"}),
+    "read references": (lambda b: read_probe(b, "skillbus/reference/*", [STREAMS["reference"]]), {"learner"}),
+    "declare a checker token": (lambda b: token_probe(b, keys.checker, keys.checkers), {"checker"}),
     "list the workers": (list_workers_probe, {"learner", "cli"}),
     "watch the workers": (watch_workers_probe, {"learner"}),
 }
@@ -475,3 +491,26 @@ def test_a_whole_run_with_every_service_in_its_role(services, tmp_path):
     task = load_task(TASK)
     in_process = learn(task, "bayes-pi2", 0, demos=task_demos(task), max_updates=1)
     assert np.array_equal(arrays["weights"], in_process.weights)
+
+
+def test_a_run_checked_by_a_remote_checker_in_its_role(services, tmp_path):
+    """`skillbus checker` as the checker identity and `learn --checker` as the learner's:
+    the rules of router-acl.json5 carry the checks, references and class announcements."""
+    from skillbus.learning import learn, task_demos
+
+    configs = start_acl_router(services, tmp_path)
+    as_ = lambda who: ("--config", str(configs[who]), "--connect", services.endpoint)
+    services.start_service("checker", "--id", "trusted-1", *as_("checker"), name="checker",
+                           what="the checker to serve", timeout=30)
+    services.start_service("worker", "-n", "1", *as_("worker"), name="worker", what="the worker to serve", timeout=30)
+    out = tmp_path / "run"
+    proc, log = services.start("learn", str(TASK), "--distributed", *as_("learner"), "--checker", "trusted-1",
+                               "--updates", "2", "--algorithm", "pi2", "--out", str(out), "--no-progress",
+                               "--no-rerun", name="learner")
+    proc.wait(timeout=180)
+    assert proc.returncode == 0, log.read_text()[-3000:]
+    meta, arrays = read_run(out)
+    assert meta["bus"]["checker"]["kind"] == "remote" and meta["bus"]["verified"] >= 1
+    assert meta["quarantined"] == [] and meta["bus"]["incompatible"] == []
+    task = load_task(TASK)
+    assert np.array_equal(arrays["weights"], learn(task, "pi2", 0, demos=task_demos(task), max_updates=2).weights)

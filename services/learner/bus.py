@@ -248,6 +248,11 @@ class BusEvaluator:
         return sorted(self.dispatcher.workers)
 
     @property
+    def results_by_worker(self) -> dict[str, int]:
+        """Valid results each worker returned for this run (for run.json)."""
+        return {w: s.results for w, s in sorted(self.dispatcher.workers.items())}
+
+    @property
     def numeric_class(self) -> str | None:
         """The run's numeric class: its checker's (None until it is known)."""
         return self.dispatcher.run_class

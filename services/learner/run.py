@@ -399,6 +399,7 @@ def run(cfg: LearnConfig) -> Path:
             bus_stats["spoofed"] = evaluator.spoofed
             bus_stats["workers"] = evaluator.workers
             bus_stats["run_id"] = evaluator.run_id
+            bus_stats["results_by_worker"] = evaluator.results_by_worker
             # One numeric class per run (skillbus.dispatch, rule 10): its checker's; the
             # workers' own, and those of another class, which got no job.
             bus_stats["numeric_class"] = evaluator.numeric_class
