@@ -20,6 +20,10 @@ that start takes is reported apart (it is paid once per run, while the first bat
 
 from __future__ import annotations
 
+import skillbus  # noqa: F401  first: pins the floating point before numpy loads (skillbus.fpenv)
+
+# isort: split
+
 import argparse
 import functools
 import multiprocessing as mp

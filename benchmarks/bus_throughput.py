@@ -85,6 +85,10 @@ Options: --task PATH, --batches N (24), --batch-size K (10), --rounds R (6), --s
 
 from __future__ import annotations
 
+import skillbus  # noqa: F401  first: pins the floating point before numpy loads (skillbus.fpenv)
+
+# isort: split
+
 import os
 
 # One BLAS thread per process (inherited by the services and the pool processes).

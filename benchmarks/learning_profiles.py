@@ -71,6 +71,10 @@ Options: --seeds N (default 10), --tasks PATH [PATH ...], --profiles P [P ...],
 
 from __future__ import annotations
 
+import skillbus  # noqa: F401  first: pins the floating point before numpy loads (skillbus.fpenv)
+
+# isort: split
+
 import os
 
 # One BLAS thread per worker process (inherited by the spawned workers).

@@ -11,6 +11,10 @@ Also checks that the learned weights are bit-identical with and without logging.
 
 from __future__ import annotations
 
+import skillbus  # noqa: F401  first: pins the floating point before numpy loads (skillbus.fpenv)
+
+# isort: split
+
 import argparse
 import json
 import statistics

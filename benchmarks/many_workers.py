@@ -21,6 +21,10 @@ that contention, so N is a lower bound for a learner on its own core.
 
 from __future__ import annotations
 
+import skillbus  # noqa: F401  first: pins the floating point before numpy loads (skillbus.fpenv)
+
+# isort: split
+
 import argparse
 import os
 import subprocess

@@ -22,6 +22,10 @@ Writes benchmarks/results/profile_calibration.json and .md.
 
 from __future__ import annotations
 
+import skillbus  # noqa: F401  first: pins the floating point before numpy loads (skillbus.fpenv)
+
+# isort: split
+
 import argparse
 import dataclasses
 import json

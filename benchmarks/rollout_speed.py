@@ -41,6 +41,10 @@ pin to; default the last core this process may use).
 
 from __future__ import annotations
 
+import skillbus  # noqa: F401  first: pins the floating point before numpy loads (skillbus.fpenv)
+
+# isort: split
+
 import os
 
 # One core: no BLAS thread pools (set before numpy is imported).

@@ -28,6 +28,10 @@ Needs root (skips with the reason otherwise).
 
 from __future__ import annotations
 
+import skillbus  # noqa: F401  first: pins the floating point before numpy loads (skillbus.fpenv)
+
+# isort: split
+
 import argparse
 import os
 import statistics
