@@ -61,6 +61,8 @@ class RolloutFailedError(SkillbusError, RuntimeError):
 LOG_EVERY = 10.0
 #: Lines of one kind logged in full before the counting starts.
 LOG_FIRST = 3
+#: Seconds a batch waits, quietly, for the classes of live workers that sent no credit yet.
+ANNOUNCE_WAIT = 2.0
 
 
 class _Tally:
@@ -396,6 +398,7 @@ class BusEvaluator:
         self._weights, self._keep = weights, keep
         self._apply(self.dispatcher.start_batch(self.batch, n, time.monotonic()))
         waiting_since: float | None = None
+        warned = False
         while not self.dispatcher.done:
             now = time.monotonic()
             before = self.dispatcher.counts["redispatched"]
@@ -406,11 +409,14 @@ class BusEvaluator:
             if self.dispatcher.outstanding and not self.dispatcher.usable():
                 other = self.dispatcher.incompatible()
                 if waiting_since is None:
-                    waiting_since = now
+                    waiting_since, warned = now, False
+                if not warned and (not self.dispatcher.unannounced() or now - waiting_since > ANNOUNCE_WAIT):
+                    # (a live worker's class comes with its next credit: an idle one sends one every 0.5 s)
+                    warned = True
                     log.warning("no rollout worker of this run's numeric class alive; waiting up to %.0f s",
                                 self.config.no_worker_timeout)
                     self.publish_status(state="waiting_for_workers", message="no rollout worker alive")
-                elif other and not self.dispatcher.unannounced() \
+                if other and not self.dispatcher.unannounced() \
                         and now - waiting_since > min(self.config.incompatible_timeout, self.config.no_worker_timeout):
                     classes: dict[str, list[str]] = {}
                     for worker, cls in other.items():
@@ -430,8 +436,9 @@ class BusEvaluator:
                     raise NoWorkersError(msg)
             elif waiting_since is not None:
                 waiting_since = None
-                log.info("rollout workers alive again: %d", len(self.alive))
-                self.publish_status(state="running", message="")
+                if warned:
+                    log.info("rollout workers alive again: %d", len(self.alive))
+                    self.publish_status(state="running", message="")
             if now - self._last_status > self.config.status_interval:
                 self.publish_status()
                 self._tally.flush()
