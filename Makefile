@@ -54,6 +54,7 @@ test-fast: lint
 lint: $(STAMP)
 	$(BIN)/ruff check shared services tests benchmarks
 	$(BIN)/mypy
+	$(BIN)/lint-imports
 
 bench: $(BENCH_STAMP)
 	$(BIN)/python benchmarks/rollout_speed.py

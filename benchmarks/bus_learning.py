@@ -36,7 +36,7 @@ from pathlib import Path
 
 import numpy as np
 
-from skillbus.harness import Services
+from skillbus.testing.harness import Services
 
 ROOT = Path(__file__).resolve().parents[1]
 TASK = ROOT / "tasks" / "paper_5_1.toml"
@@ -44,13 +44,13 @@ TASK = ROOT / "tasks" / "paper_5_1.toml"
 
 @functools.lru_cache(maxsize=4)
 def _pool_task(path: str):
-    from skillbus.task import load_task
+    from skillbus.task.spec import load_task
 
     return load_task(path)  # once per pool process, as Ray's actors and the bus's workers hold theirs
 
 
 def _pool_rollout(args):
-    from skillbus.rollout import rollout
+    from skillbus.learn.rollout import rollout
 
     path, weights, keep = args
     return rollout(_pool_task(path), weights, keep_execution=keep)
@@ -83,12 +83,12 @@ class RayEvaluator:
         @ray.remote
         class RolloutActor:
             def __init__(self, path: str) -> None:
-                from skillbus.task import load_task
+                from skillbus.task.spec import load_task
 
                 self.task = load_task(path)
 
             def rollout(self, weights, keep):
-                from skillbus.rollout import rollout
+                from skillbus.learn.rollout import rollout
 
                 return rollout(self.task, weights, keep_execution=keep)
 
@@ -115,10 +115,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--no-backups", action="store_true", help="the bus without backup tasks")
     args = parser.parse_args(argv)
 
-    from skillbus.learning import InProcessEvaluator, learn, task_demos
-    from skillbus.messages import Status
-    from skillbus.task import load_task
-    from skillbus.transport import TransportConfig, open_session
+    from skillbus.bus.transport import TransportConfig, open_session
+    from skillbus.bus.wire import Status
+    from skillbus.learn.loop import InProcessEvaluator, learn, task_demos
+    from skillbus.task.spec import load_task
     from skillbus_learner.bus import BusConfig, BusEvaluator
 
     task = load_task(TASK)

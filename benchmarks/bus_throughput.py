@@ -3,7 +3,7 @@
 What does the rollout service over Zenoh cost, and does it scale from 1 to 2 workers?
 
 Starts, as separate processes each in its own process group (killed at the end, also on
-error; skillbus.harness, which waits for each one's --ready-file), a Zenoh router
+error; skillbus.testing.harness, which waits for each one's --ready-file), a Zenoh router
 ``python -m skillbus.cli router --listen tcp/127.0.0.1:<free port>`` and rollout workers
 ``python -m skillbus.cli worker -n 1 --connect <that endpoint>`` (one process each), and
 measures in this one run:
@@ -112,12 +112,12 @@ from pathlib import Path
 import msgpack
 import numpy as np
 
-from skillbus.harness import Services
-from skillbus.learning import InProcessEvaluator, imitate, task_demos
-from skillbus.messages import Status
-from skillbus.rollout import rollout
-from skillbus.task import Task, load_task, parse_task
-from skillbus.transport import TransportConfig, keys, open_session
+from skillbus.bus.transport import TransportConfig, keys, open_session
+from skillbus.bus.wire import Status
+from skillbus.learn.loop import InProcessEvaluator, imitate, task_demos
+from skillbus.learn.rollout import rollout
+from skillbus.task.spec import Task, load_task, parse_task
+from skillbus.testing.harness import Services
 from skillbus_learner.bus import BusConfig, BusEvaluator
 from skillbus_worker.worker import WorkerConfig
 
@@ -177,7 +177,7 @@ def steal_seconds() -> float:
 
 
 # -------------------------------------------------------------------- services
-# The router and the workers: skillbus.harness (separate `skillbus` processes, each in its
+# The router and the workers: skillbus.testing.harness (separate `skillbus` processes, each in its
 # own process group, logs in LOGS, ready files). What follows reads the counts they log.
 def rollouts_logged(services: Services) -> dict[str, int]:
     """Roll-outs each worker logged when it stopped (warm-ups included)."""

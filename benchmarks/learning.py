@@ -5,7 +5,7 @@ paper's tasks.
 
 For each task (default tasks/paper_5_1.toml, tasks/paper_5_2.toml as printed and
 tasks/paper_5_2_corrected.toml), each algorithm (pi2, bayes-pi2, conditioning) and each
-seed 0..N-1, runs ``skillbus.learning.learn(task, algorithm, seed)`` in-process, in a
+seed 0..N-1, runs ``skillbus.learn.loop.learn(task, algorithm, seed)`` in-process, in a
 ``multiprocessing`` Pool with the 'spawn' start method (PyBullet's DIRECT client does
 not survive fork), one run per pool task.
 
@@ -94,8 +94,8 @@ def tol_key(tol: float) -> str:
 def run_one(job: tuple[str, str, int, int | None, bool]) -> dict:
     """One learning run; the trajectories only when ``keep`` (seed 0)."""
     task_path, algorithm, seed, max_updates, keep = job
-    from skillbus.learning import learn
-    from skillbus.task import load_task
+    from skillbus.learn.loop import learn
+    from skillbus.task.spec import load_task
 
     task = load_task(ROOT / task_path)
     t0 = time.perf_counter()
@@ -296,7 +296,7 @@ def plot_learning(runs: list[dict], task: str, path: Path) -> None:
 def plot_trajectories(runs: list[dict], task: str, path: Path) -> None:
     import matplotlib.pyplot as plt
 
-    from skillbus.ur5 import JOINT_NAMES
+    from skillbus.robot.sim import JOINT_NAMES
 
     seed0 = {r["algorithm"]: r for r in runs if r["task"] == task and "traj" in r}
     if not seed0:
@@ -361,7 +361,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--no-plots", action="store_true")
     args = parser.parse_args(argv)
 
-    from skillbus.task import load_task
+    from skillbus.task.spec import load_task
 
     task_names = [load_task(ROOT / p).name for p in args.tasks]
     # Long runs first so the pool's tail is short.

@@ -6,7 +6,7 @@ UR5e, over seeds, and the roll-out time of each profile.
 For each task (default tasks/paper_5_1.toml and tasks/paper_5_2_corrected.toml), each
 profile (ideal, ur5-cb3, ur5e: ``load_task(path, profile=...)``), each algorithm
 (conditioning, pi2, bayes-pi2, bayes-pi2+promp, ilc, cma-es, pibb) and each seed
-0..N-1, runs ``skillbus.learning.learn(task, algorithm, seed, max_updates=...)``
+0..N-1, runs ``skillbus.learn.loop.learn(task, algorithm, seed, max_updates=...)``
 in-process, in a ``multiprocessing`` Pool with the 'spawn' start method (PyBullet's
 DIRECT client does not survive fork), one run per pool task.
 
@@ -144,7 +144,7 @@ METRICS = (
 # ------------------------------------------------------------------ tasks
 def build_task(task_path: str, profile: str, algorithm: str):
     """The task on ``profile``, and the learner's name: "X+promp" is X with ProMP-shaped noise."""
-    from skillbus.task import load_task
+    from skillbus.task.spec import load_task
 
     task = load_task(ROOT / task_path, profile=profile)
     if algorithm.endswith(PROMP_SUFFIX):
@@ -171,7 +171,7 @@ def check_promp_task(task_path: str) -> dict:
 
 def reference_limits(sim) -> tuple[float, float]:
     """(speed rad/s, acceleration rad/s^2) limits of ``sim``; the UR's for the ideal profile."""
-    from skillbus.profiles import profile_defaults
+    from skillbus.robot.profiles import profile_defaults
 
     ur = profile_defaults("ur5-cb3")
     speed = sim.max_joint_speed if np.isfinite(sim.max_joint_speed) else ur["max_joint_speed"]
@@ -183,7 +183,7 @@ def reference_limits(sim) -> tuple[float, float]:
 def run_one(job: tuple[str, str, str, int, int, bool]) -> dict:
     """One learning run; the trajectories only when ``keep``."""
     task_path, profile, algorithm, seed, max_updates, keep = job
-    from skillbus.learning import learn
+    from skillbus.learn.loop import learn
 
     task, learner_name = build_task(task_path, profile, algorithm)
     t0 = time.perf_counter()
@@ -271,9 +271,9 @@ def from_json(r: dict) -> dict:
 # ------------------------------------------------------------------ roll-out timing
 def time_rollouts(task_paths: list[str], profiles: list[str], reps: int) -> list[dict]:
     """Median roll-out time per profile, interleaved per repetition (see the docstring)."""
-    from skillbus.learning import imitate, task_demos
-    from skillbus.rollout import rollout
-    from skillbus.task import load_task
+    from skillbus.learn.loop import imitate, task_demos
+    from skillbus.learn.rollout import rollout
+    from skillbus.task.spec import load_task
 
     out = []
     for path in task_paths:
@@ -454,7 +454,7 @@ def plot_trajectories(runs: list[dict], task: str, path: Path, profile: str = "u
     """Seed 0 on ``profile``: commanded vs executed of two joints, whole motion and near each via-point."""
     import matplotlib.pyplot as plt
 
-    from skillbus.ur5 import JOINT_NAMES
+    from skillbus.robot.sim import JOINT_NAMES
 
     algs = ("conditioning", "ilc", "bayes-pi2")
     seed0 = {r["algorithm"]: r for r in runs
@@ -523,12 +523,12 @@ def main(argv: list[str] | None = None) -> int:
     if args.quick:
         args.seeds, args.max_updates, args.timing_reps = 1, 3, 3
 
-    from skillbus.learners import ALGORITHMS as KNOWN
-    from skillbus.task import load_task
+    from skillbus.learn.algorithms import ALGORITHMS as KNOWN
+    from skillbus.task.spec import load_task
 
     missing = sorted({a.removesuffix(PROMP_SUFFIX) for a in args.algorithms} - set(KNOWN))
     if missing:
-        parser.error(f"algorithm(s) {', '.join(missing)} not in skillbus.learners.ALGORITHMS ({', '.join(KNOWN)})")
+        parser.error(f"algorithm(s) {', '.join(missing)} not in skillbus.learn.algorithms.ALGORITHMS ({', '.join(KNOWN)})")
 
     started = time.perf_counter()
     date = _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")

@@ -35,7 +35,7 @@ from pathlib import Path
 
 import numpy as np
 
-from skillbus.harness import Services
+from skillbus.testing.harness import Services
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -57,10 +57,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--batch", type=int, default=100)
     args = parser.parse_args(argv)
 
-    from skillbus.messages import Status
-    from skillbus.rollout import rollout
-    from skillbus.task import load_task, parse_task
-    from skillbus.transport import TransportConfig, open_session
+    from skillbus.bus.transport import TransportConfig, open_session
+    from skillbus.bus.wire import Status
+    from skillbus.learn.rollout import rollout
+    from skillbus.task.spec import load_task, parse_task
     from skillbus_learner.bus import BusConfig, BusEvaluator
 
     full = load_task(ROOT / "tasks" / "paper_5_1.toml")

@@ -70,10 +70,10 @@ def joint_lags(t: np.ndarray, x: np.ndarray, y: np.ndarray) -> list[float]:
 
 
 def simulate(profile: str) -> dict:
-    from skillbus.learning import imitate, task_demos
-    from skillbus.rollout import commanded_trajectory
-    from skillbus.task import load_task
-    from skillbus.ur5 import UR5Sim
+    from skillbus.learn.loop import imitate, task_demos
+    from skillbus.learn.rollout import commanded_trajectory
+    from skillbus.robot.sim import UR5Sim
+    from skillbus.task.spec import load_task
 
     task = load_task(ROOT / "tasks" / "paper_5_1.toml", profile=profile)
     cfg = task.sim

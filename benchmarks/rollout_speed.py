@@ -5,7 +5,7 @@ How fast is one roll-out, and how much of it is PyBullet?
 Measures in one process, pinned to one core, interleaved (A B C D, then D C B A, ...)
 so that slow drifts and noise from other processes hit every variant alike:
 
-  rollout   ``skillbus.rollout.rollout(task, weights)`` of the 3 s task
+  rollout   ``skillbus.learn.rollout.rollout(task, weights)`` of the 3 s task
             (tasks/paper_5_1.toml, weights = ProMP mean of the task's simulated demos):
             ProMP trajectory, execution on the simulated UR5, recording, cost (Eq. 17).
   execute   ``UR5Sim.execute`` alone (the commanded trajectory precomputed); extra
@@ -64,12 +64,12 @@ from pathlib import Path
 import numpy as np
 import pybullet
 
-from skillbus.costs import via_point_cost
-from skillbus.learning import imitate, task_demos
-from skillbus.rollout import commanded_trajectory, rollout, simulator
-from skillbus.task import load_task
-from skillbus.ur5 import UR5Sim
-from skillbus.ur5_model import N_JOINTS
+from skillbus.learn.loop import imitate, task_demos
+from skillbus.learn.rollout import commanded_trajectory, rollout, simulator
+from skillbus.robot.model import N_JOINTS
+from skillbus.robot.sim import UR5Sim
+from skillbus.task.costs import via_point_cost
+from skillbus.task.spec import load_task
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "benchmarks" / "results" / "rollout_speed.json"

@@ -1,7 +1,7 @@
 """sudo .venv/bin/python benchmarks/wan.py [--updates 10] [--repeats 2] [--scenarios ...]
 
 Does adding a machine ever slow a run? Whole learning runs with rollout workers behind an
-emulated wide-area link (skillbus.wanlab: a network namespace per remote machine, joined
+emulated wide-area link (skillbus.testing.wanlab: a network namespace per remote machine, joined
 to this one by a user-space delay line that adds a fixed round trip).
 
 Bayesian-PI2 on tasks/paper_5_1.toml, seed 0, ``--updates`` updates (10 roll-outs each,
@@ -42,7 +42,7 @@ from pathlib import Path
 
 import numpy as np
 
-from skillbus.harness import Services
+from skillbus.testing.harness import Services
 
 ROOT = Path(__file__).resolve().parents[1]
 TASK = ROOT / "tasks" / "paper_5_1.toml"
@@ -70,9 +70,9 @@ class Counting:
 
 
 def run_scenario(spec: str, hosts: dict, task, demos, updates: int, tmp: Path, tag: str) -> dict:
-    from skillbus.learning import learn
-    from skillbus.messages import Status
-    from skillbus.transport import TransportConfig, open_session
+    from skillbus.bus.transport import TransportConfig, open_session
+    from skillbus.bus.wire import Status
+    from skillbus.learn.loop import learn
     from skillbus_learner.bus import BusConfig, BusEvaluator
 
     parts = spec.split(",")
@@ -133,9 +133,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--verbose", action="store_true", help="per-worker round trip, roll-out time, results")
     args = parser.parse_args(argv)
 
-    from skillbus.learning import InProcessEvaluator, learn, task_demos
-    from skillbus.task import load_task
-    from skillbus.wanlab import Wan, unavailable
+    from skillbus.learn.loop import InProcessEvaluator, learn, task_demos
+    from skillbus.task.spec import load_task
+    from skillbus.testing.wanlab import Wan, unavailable
 
     reason = unavailable()
     if reason is not None:

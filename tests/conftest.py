@@ -13,8 +13,8 @@ from pathlib import Path
 import pytest
 
 import skillbus  # noqa: F401  before numpy: pins the floating point (skillbus.fpenv)
-from skillbus import harness
-from skillbus.harness import free_port
+from skillbus.testing import harness
+from skillbus.testing.harness import free_port
 
 __all__ = ["ROOT", "Services", "free_port", "wait_for"]
 
@@ -57,7 +57,7 @@ def pytest_collection_modifyitems(config, items):
 
 
 class Services(harness.Services):
-    """The test's services (skillbus.harness): logs and ready files in its tmp_path, which
+    """The test's services (skillbus.testing.harness): logs and ready files in its tmp_path, which
     is also the services' working folder; ``cli`` runs from the checkout.
 
     ``router()``, ``worker(name, n=..)`` and ``recorder(db, ...)`` return once the service

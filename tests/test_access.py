@@ -11,8 +11,8 @@ from pathlib import Path
 
 import pytest
 
-from skillbus.runs import read_run
-from skillbus.transport import TransportConfig, open_session
+from skillbus.bus.transport import TransportConfig, open_session
+from skillbus.runs.folder import read_run
 
 from .conftest import ROOT, free_port
 

@@ -1,11 +1,11 @@
-"""Unit tests of skillbus.learners: heuristic window, Bayesian-PI2, PI2 ask/tell, conditioning."""
+"""Unit tests of skillbus.learn.algorithms: heuristic window, Bayesian-PI2, PI2 ask/tell, conditioning."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from skillbus.learners import (
+from skillbus.learn.algorithms import (
     ALGORITHMS,
     PI2,
     BayesPI2,
@@ -15,7 +15,7 @@ from skillbus.learners import (
     make_learner,
     relative_change,
 )
-from skillbus.promp import ProMP, ViaPoint
+from skillbus.primitives.promp import ProMP, ViaPoint
 
 DURATION = 3.0
 RATE = 125.0
@@ -258,8 +258,8 @@ def test_learners_do_not_modify_the_promp(promp):
 
 # ------------------------------------------------------------------- make_learner
 def test_make_learner_builds_each_algorithm(promp):
-    from skillbus.bbo import CMAES, PIBB
-    from skillbus.learners import ILC
+    from skillbus.learn.algorithms import ILC
+    from skillbus.learn.bbo import CMAES, PIBB
 
     expected = {"pi2": PI2, "bayes-pi2": BayesPI2, "conditioning": Conditioning, "ilc": ILC,
                 "cma-es": CMAES, "pibb": PIBB}

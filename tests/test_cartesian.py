@@ -1,5 +1,5 @@
 """Cartesian via-points: parsing, the ProMP-most-likely IK, the solved task file, and a
-Cartesian task learned on the bus, killed and resumed (skillbus.cartesian)."""
+Cartesian task learned on the bus, killed and resumed (skillbus.task.cartesian)."""
 
 from __future__ import annotations
 
@@ -11,7 +11,10 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from skillbus.cartesian import (
+from skillbus.learn.loop import imitate, learn, task_demos
+from skillbus.learn.rollout import rollout
+from skillbus.runs.folder import read_curve, read_run
+from skillbus.task.cartesian import (
     POSITION_TOLERANCE,
     CartesianError,
     Kinematics,
@@ -21,10 +24,7 @@ from skillbus.cartesian import (
     resolved_source,
     solve_via_point,
 )
-from skillbus.learning import imitate, learn, task_demos
-from skillbus.rollout import rollout
-from skillbus.runs import read_curve, read_run
-from skillbus.task import CartesianTarget, TaskError, load_task, parse_task
+from skillbus.task.spec import CartesianTarget, TaskError, load_task, parse_task
 
 from .conftest import ROOT, wait_for
 

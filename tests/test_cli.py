@@ -7,7 +7,7 @@ import sys
 
 import pytest
 
-from skillbus.cli import _COMMANDS, build_parser
+from skillbus.cli import build_parser, commands
 
 HEAVY = ("pybullet", "rerun", "zenoh", "sqlite3", "scipy", "rosbags")
 
@@ -34,7 +34,7 @@ def test_a_command_loads_only_what_it_needs(argv, allowed):
 
 def test_the_full_parser_knows_every_command_and_its_options():
     parser = build_parser()
-    for name in _COMMANDS:
+    for name in commands():
         args = {"learn": ["learn", "t.toml"], "check": ["check", "t.toml"], "view": ["view", "r"],
                 "summary": ["summary", "r"], "export": ["export", "r", "--format", "csv", "--out", "o"],
                 "demos": ["demos", "list"]}.get(name, [name])

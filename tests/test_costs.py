@@ -1,18 +1,18 @@
-"""Unit tests of skillbus.costs (Eqs. 10, 11, 17)."""
+"""Unit tests of skillbus.task.costs (Eqs. 10, 11, 17)."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from skillbus.costs import (
+from skillbus.learn.pi2 import cost_to_go
+from skillbus.task.costs import (
     PART_NAMES,
     CostWeights,
     interpolate_state,
     via_point_cost,
     via_point_steps,
 )
-from skillbus.pi2 import cost_to_go
 
 RATE = 125.0
 N_STEPS = 376  # 3 s at 125 Hz, both ends included

@@ -1,5 +1,5 @@
-"""Demonstration data between its shapes (skillbus.demo_convert), through the real wire
-encoding (skillbus.messages.encode / decode) and a real SQLite store in tmp_path.
+"""Demonstration data between its shapes (skillbus.bus.demo_wire), through the real wire
+encoding (skillbus.bus.wire.encode / decode) and a real SQLite store in tmp_path.
 
     RawDemo --item_from_raw--> DemoItem --encode--> bytes --decode--> DemoItem --raw_from_item--> RawDemo
     StoredDemo --item_from_stored--> DemoItem          RawDemo --demo_from_raw--> Demonstration
@@ -15,13 +15,15 @@ import msgpack
 import numpy as np
 import pytest
 
-from skillbus import demo_io, demos, messages
-from skillbus.demo_convert import demo_from_raw, item_from_raw, item_from_stored, raw_from_demo, raw_from_item
-from skillbus.demo_io import DemoError, RawDemo, check_demo, line_runs, read_demo_file, write_demo_file
-from skillbus.demo_store import DemoStore
-from skillbus.demos import Demonstration
-from skillbus.messages import DemoItem, DemoReply, DemoUpload, MessageError, decode, encode, pack_array
-from skillbus.ur5_model import JOINT_NAMES, N_JOINTS
+from skillbus.bus import wire as messages
+from skillbus.bus.demo_wire import demo_from_raw, item_from_raw, item_from_stored, raw_from_demo, raw_from_item
+from skillbus.bus.wire import DemoItem, DemoReply, DemoUpload, MessageError, decode, encode, pack_array
+from skillbus.demos import files as demo_io
+from skillbus.demos import formats as demos
+from skillbus.demos.files import DemoError, RawDemo, check_demo, line_runs, read_demo_file, write_demo_file
+from skillbus.demos.formats import Demonstration
+from skillbus.demos.store import DemoStore
+from skillbus.robot.model import JOINT_NAMES, N_JOINTS
 
 ROOT = Path(__file__).resolve().parents[1]
 START = np.array([0.2, -1.8, 1.6, -1.4, -0.6, -0.3])
@@ -284,8 +286,8 @@ def test_units_and_formats_are_defined_once():
 
 
 def test_only_messages_and_demo_convert_build_demo_items():
-    """The other modules convert through skillbus.demo_convert (the tests may build items)."""
-    allowed = {ROOT / "shared/skillbus/messages.py", ROOT / "shared/skillbus/demo_convert.py"}
+    """The other modules convert through skillbus.bus.demo_wire (the tests may build items)."""
+    allowed = {ROOT / "shared/skillbus/bus/wire.py", ROOT / "shared/skillbus/bus/demo_wire.py"}
     builders = [path.relative_to(ROOT) for folder in ("shared", "services") for path in (ROOT / folder).rglob("*.py")
                 if path not in allowed and re.search(r"\bDemoItem\(", path.read_text())]
     assert builders == []

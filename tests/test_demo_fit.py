@@ -1,6 +1,6 @@
-"""Unit tests of skillbus.demo_fit: do the demonstrations fit the task before imitation?
+"""Unit tests of skillbus.demos.fit: do the demonstrations fit the task before imitation?
 
-Mismatched demos are built from the task's own kinesthetic plan (skillbus.demos.demo_plan,
+Mismatched demos are built from the task's own kinesthetic plan (skillbus.demos.formats.demo_plan,
 pure numpy) and then moved: a start offset that fades out by the goal, a goal offset that
 fades in, time stretched. The fitting case is the simulated demos the learner makes itself.
 """
@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from skillbus.demo_fit import (
+from skillbus.demos.fit import (
     ACCEPT_FLAG,
     DEFAULT_DURATION_REL_TOL,
     DEFAULT_GOAL_TOL,
@@ -23,10 +23,10 @@ from skillbus.demo_fit import (
     check_demos_fit,
     require_demos_fit,
 )
-from skillbus.demos import Demonstration, demo_plan
-from skillbus.promp import BasisFunctions, ProMP, block_basis
-from skillbus.task import load_task
-from skillbus.ur5_model import JOINT_NAMES
+from skillbus.demos.formats import Demonstration, demo_plan
+from skillbus.primitives.promp import BasisFunctions, ProMP, block_basis
+from skillbus.robot.model import JOINT_NAMES
+from skillbus.task.spec import load_task
 
 ROOT = Path(__file__).resolve().parents[1]
 SHOULDER_LIFT = JOINT_NAMES.index("shoulder_lift_joint")
@@ -75,7 +75,7 @@ def stretched(demo: Demonstration, factor: float) -> Demonstration:
 # ------------------------------------------------------------------- fitting demos
 @pytest.fixture(scope="module")
 def simulated(task):
-    from skillbus.learning import task_demos
+    from skillbus.learn.loop import task_demos
 
     return task_demos(task)
 
@@ -289,5 +289,5 @@ def test_joint_names_need_no_simulator():
     import subprocess
     import sys
 
-    code = "import sys, skillbus.demo_fit; assert 'pybullet' not in sys.modules, 'pybullet imported'"
+    code = "import sys, skillbus.demos.fit; assert 'pybullet' not in sys.modules, 'pybullet imported'"
     subprocess.run([sys.executable, "-c", code], check=True)

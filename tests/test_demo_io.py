@@ -1,4 +1,4 @@
-"""Reading, checking and writing demonstration files (skillbus.demo_io).
+"""Reading, checking and writing demonstration files (skillbus.demos.files).
 
 Every file is written into tmp_path the way its recorder writes it: ur_rtde's
 startFileRecording (comma separated, fixed 6 decimals), the UR RTDE client's
@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from skillbus.demo_io import (
+from skillbus.demos.files import (
     FORMATS,
     CheckedDemo,
     DemoError,
@@ -27,8 +27,8 @@ from skillbus.demo_io import (
     to_radians,
     write_demo_file,
 )
-from skillbus.demos import Demonstration
-from skillbus.ur5 import JOINT_NAMES
+from skillbus.demos.formats import Demonstration
+from skillbus.robot.sim import JOINT_NAMES
 
 START = np.array([0.2, -1.8, 1.6, -1.4, -0.6, -0.3])
 GOAL = np.array([1.2, -1.0, 0.9, -0.6, -0.3, 0.3])

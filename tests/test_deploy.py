@@ -1,6 +1,6 @@
 """The deployment files (deploy/, .dockerignore) and the connect retry they rely on.
 
-Without Docker or a cluster: the Zenoh connect retry of skillbus.transport against a
+Without Docker or a cluster: the Zenoh connect retry of skillbus.bus.transport against a
 router that starts late; the compose files and Kubernetes manifests parsed and checked
 against each other and against the real `skillbus` command line (every command parses
 with its subcommand's parser, every secret and volume referenced exists, every file a
@@ -27,8 +27,8 @@ from pathlib import Path
 import pytest
 import zenoh
 
+from skillbus.bus.transport import TransportConfig, add_transport_args, open_session, transport_from_args, zenoh_config
 from skillbus.cli import build_parser
-from skillbus.transport import TransportConfig, add_transport_args, open_session, transport_from_args, zenoh_config
 
 from .conftest import free_port
 

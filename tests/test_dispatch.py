@@ -1,4 +1,4 @@
-"""The sans-I/O dispatcher, rule by rule (skillbus.dispatch's docstring), with a fake clock.
+"""The sans-I/O dispatcher, rule by rule (skillbus.bus.dispatch's docstring), with a fake clock.
 
 A roll-out's "result" here is a pure function of its index (``value(i)``), as a real one
 is of (task, weights), and its fingerprint is that value's text: a lying worker returns
@@ -13,7 +13,7 @@ import math
 
 import pytest
 
-from skillbus.dispatch import DispatchConfig, Dispatcher, Fail, Quarantine, Send, Verify
+from skillbus.bus.dispatch import DispatchConfig, Dispatcher, Fail, Quarantine, Send, Verify
 
 
 def value(index: int) -> float:

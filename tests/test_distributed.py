@@ -17,14 +17,14 @@ import msgpack
 import numpy as np
 import pytest
 
-from skillbus.harness import wait_for_queryable, wait_for_subscriber
-from skillbus.learning import learn, task_demos
-from skillbus.messages import Job, Result, TaskBlob, decode, encode
-from skillbus.rollout import rollout
-from skillbus.runs import read_curve, read_run
-from skillbus.status import collect_status, format_status
-from skillbus.task import load_task
-from skillbus.transport import TransportConfig, keys, open_session, put, serve_queries, subscribe_to_queue
+from skillbus.bus.status import collect_status, format_status
+from skillbus.bus.transport import TransportConfig, keys, open_session, put, serve_queries, subscribe_to_queue
+from skillbus.bus.wire import Job, Result, TaskBlob, decode, encode
+from skillbus.learn.loop import learn, task_demos
+from skillbus.learn.rollout import rollout
+from skillbus.runs.folder import read_curve, read_run
+from skillbus.task.spec import load_task
+from skillbus.testing.harness import wait_for_queryable, wait_for_subscriber
 from skillbus_learner.run import run_id_of
 
 from .conftest import ROOT, wait_for
@@ -393,7 +393,7 @@ def test_learner_rejects_bad_messages_and_ignores_late_and_duplicate_results(ser
 
 
 def test_worker_refuses_a_task_beyond_its_limits(services, task, tmp_path):
-    from skillbus.task import parse_task
+    from skillbus.task.spec import parse_task
 
     endpoint = services.router()
     services.worker("w")

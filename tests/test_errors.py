@@ -29,21 +29,21 @@ TASK = ROOT / "tasks" / "paper_5_1.toml"
 ERRORS = [
     ("skillbus.errors", "UsageError", ValueError),
     ("skillbus.errors", "BusError", RuntimeError),
-    ("skillbus.messages", "MessageError", ValueError),
-    ("skillbus.task", "TaskError", ValueError),
-    ("skillbus.cartesian", "CartesianError", ValueError),
-    ("skillbus.export", "ExportError", ValueError),
-    ("skillbus.demo_io", "DemoError", ValueError),
-    ("skillbus.demo_fit", "DemoFitError", ValueError),
-    ("skillbus.rosbag_io", "JointNamesError", ValueError),
-    ("skillbus.demo_store", "StoreError", RuntimeError),
-    ("skillbus.demo_store", "DuplicateDemoError", RuntimeError),
-    ("skillbus.ur5_model", "ModelError", RuntimeError),
-    ("skillbus.harness", "ServiceError", RuntimeError),
+    ("skillbus.bus.wire", "MessageError", ValueError),
+    ("skillbus.task.spec", "TaskError", ValueError),
+    ("skillbus.task.cartesian", "CartesianError", ValueError),
+    ("skillbus.runs.export", "ExportError", ValueError),
+    ("skillbus.demos.files", "DemoError", ValueError),
+    ("skillbus.demos.fit", "DemoFitError", ValueError),
+    ("skillbus.demos.rosbag", "JointNamesError", ValueError),
+    ("skillbus.demos.store", "StoreError", RuntimeError),
+    ("skillbus.demos.store", "DuplicateDemoError", RuntimeError),
+    ("skillbus.robot.model", "ModelError", RuntimeError),
+    ("skillbus.testing.harness", "ServiceError", RuntimeError),
     ("skillbus_learner.bus", "NoWorkersError", RuntimeError),
     ("skillbus_learner.bus", "IncompatibleWorkersError", RuntimeError),
     ("skillbus_learner.bus", "RolloutFailedError", RuntimeError),
-    ("skillbus_recorder.client", "RecorderError", RuntimeError),
+    ("skillbus.bus.recorder_client", "RecorderError", RuntimeError),
 ]
 
 
@@ -59,9 +59,9 @@ def test_every_project_error_is_a_skillbus_error_and_keeps_its_builtin_base(modu
 
 
 def test_the_subclasses_keep_their_parents():
-    from skillbus.cartesian import CartesianError
-    from skillbus.demo_store import DuplicateDemoError, StoreError
-    from skillbus.task import TaskError
+    from skillbus.demos.store import DuplicateDemoError, StoreError
+    from skillbus.task.cartesian import CartesianError
+    from skillbus.task.spec import TaskError
 
     assert issubclass(CartesianError, TaskError) and issubclass(DuplicateDemoError, StoreError)
 
@@ -70,7 +70,7 @@ def test_no_public_error_class_is_left_out():
     """Every public exception class defined in the library or a service is listed above."""
     found = set()
     for package in (skillbus, skillbus_learner, skillbus_worker, skillbus_recorder):
-        for info in pkgutil.iter_modules(package.__path__, package.__name__ + "."):
+        for info in pkgutil.walk_packages(package.__path__, package.__name__ + "."):  # subpackages too
             module = importlib.import_module(info.name)
             for name, obj in inspect.getmembers(module, inspect.isclass):
                 if obj.__module__ == module.__name__ and issubclass(obj, BaseException) and not name.startswith("_"):
@@ -98,7 +98,7 @@ def test_debug_level_adds_the_traceback(tmp_path, capsys):
     assert main(["--log-level", "debug", "check", str(_bad_task(tmp_path))]) == 2
     err = capsys.readouterr().err
     assert err.startswith("skillbus check: error: ")
-    assert "Traceback (most recent call last)" in err and "skillbus.task.TaskError" in err
+    assert "Traceback (most recent call last)" in err and "skillbus.task.spec.TaskError" in err
 
 
 @pytest.mark.parametrize("argv, message", [
@@ -124,7 +124,7 @@ def test_an_unexpected_exception_is_not_swallowed(tmp_path, monkeypatch, capsys,
     def read_summary(run):
         raise bug
 
-    monkeypatch.setattr("skillbus.summary.read_summary", read_summary)
+    monkeypatch.setattr("skillbus.runs.summary.read_summary", read_summary)
     with pytest.raises(type(bug)) as raised:
         main(["summary", str(tmp_path)])
     assert raised.value is bug
@@ -135,7 +135,7 @@ def test_ctrl_c_is_still_exit_code_130(tmp_path, monkeypatch, capsys):
     def read_summary(run):
         raise KeyboardInterrupt
 
-    monkeypatch.setattr("skillbus.summary.read_summary", read_summary)
+    monkeypatch.setattr("skillbus.runs.summary.read_summary", read_summary)
     assert main(["summary", str(tmp_path)]) == 130
     assert capsys.readouterr().err == "skillbus summary: interrupted\n"
 
@@ -155,9 +155,9 @@ class _Session:
 
 
 def test_the_worker_logs_a_failed_job_in_one_line_and_its_traceback_at_debug(caplog):
-    from skillbus.messages import Job, Result, decode, encode
-    from skillbus.task import TaskError
-    from skillbus.transport import TransportConfig
+    from skillbus.bus.transport import TransportConfig
+    from skillbus.bus.wire import Job, Result, decode, encode
+    from skillbus.task.spec import TaskError
     from skillbus_worker.worker import WorkerConfig, _Worker
 
     worker = _Worker(WorkerConfig(transport=TransportConfig()), "w-1", threading.Event())

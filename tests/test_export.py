@@ -7,7 +7,7 @@ the real command and reads the file back: the URScript servoj lines, the ur_rtde
 run with --dry-run in its own process, the CSV rows, the YAML points, the bag's message
 (with rosbags, as a ROS 2 tool would read it). The reference is
 what the run stored (result.npz's q_commanded, at the task's 125 Hz), or what
-skillbus.rollout.commanded_trajectory gives for stored weights.
+skillbus.learn.rollout.commanded_trajectory gives for stored weights.
 """
 
 from __future__ import annotations
@@ -26,11 +26,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from skillbus import export
 from skillbus.cli import build_parser, main
-from skillbus.runs import read_run
-from skillbus.task import load_task
-from skillbus.ur5_model import JOINT_NAMES
+from skillbus.robot.model import JOINT_NAMES
+from skillbus.runs import export
+from skillbus.runs.folder import read_run
+from skillbus.task.spec import load_task
 
 ROOT = Path(__file__).resolve().parents[1]
 RATE = 125.0
@@ -89,7 +89,7 @@ def copy_run(run_dir: Path, dest: Path, meta_changes: dict | None = None, **arra
 
 def with_weights(run_dir: Path, dest: Path, weights: np.ndarray) -> Path:
     """A copy whose final policy is ``weights``, its q_commanded recomputed as the learner does."""
-    from skillbus.rollout import commanded_trajectory
+    from skillbus.learn.rollout import commanded_trajectory
 
     task = load_task(run_dir / "task.toml")
     q, _, _ = commanded_trajectory(task, weights)
@@ -436,7 +436,7 @@ def test_ros2_bag_folder_must_be_new_or_empty(run_dir, stored, tmp_path, capsys)
 
 # ------------------------------------------------------------------ --best policy
 def test_best_exports_the_best_weights(run_dir, stored, tmp_path):
-    from skillbus.rollout import commanded_trajectory
+    from skillbus.learn.rollout import commanded_trajectory
 
     _, arrays = stored
     best = arrays["best_weights"].copy()

@@ -20,9 +20,9 @@ PROBE = """
 import hashlib, json
 import skillbus
 from skillbus.fpenv import describe
-from skillbus.rollout import rollout
-from skillbus.task import load_task
-from skillbus.learning import imitate, task_demos
+from skillbus.learn.rollout import rollout
+from skillbus.task.spec import load_task
+from skillbus.learn.loop import imitate, task_demos
 task = load_task("tasks/paper_5_1.toml")
 promp = imitate(task, task_demos(task))
 r = rollout(task, promp.mean)

@@ -2,9 +2,9 @@
 
 Each decoder has one documented error type, and that is all it may raise:
 
-* ``skillbus.messages.decode(data, expected)``: a message, or :class:`MessageError`;
-* ``skillbus.task.parse_task(text, origin)``: a Task, or :class:`TaskError`;
-* ``skillbus.demo_io.read_demo_file(path, units, fmt)`` then ``check_demo(raw)``: a
+* ``skillbus.bus.wire.decode(data, expected)``: a message, or :class:`MessageError`;
+* ``skillbus.task.spec.parse_task(text, origin)``: a Task, or :class:`TaskError`;
+* ``skillbus.demos.files.read_demo_file(path, units, fmt)`` then ``check_demo(raw)``: a
   RawDemo / CheckedDemo, or :class:`DemoError`.
 
 Any other exception, a call that does not return within ``HANG_SECONDS`` (a watchdog,
@@ -53,11 +53,11 @@ from hypothesis import HealthCheck, assume, currently_in_test_context, event, ex
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
-from skillbus import messages as M
-from skillbus.demo_io import DemoError, RawDemo, check_demo, read_demo_file, write_demo_file
-from skillbus.messages import MessageError
-from skillbus.task import Task, TaskError, parse_task
-from skillbus.ur5_model import JOINT_NAMES, joint_limits
+from skillbus.bus import wire as M
+from skillbus.bus.wire import MessageError
+from skillbus.demos.files import DemoError, RawDemo, check_demo, read_demo_file, write_demo_file
+from skillbus.robot.model import JOINT_NAMES, joint_limits
+from skillbus.task.spec import Task, TaskError, parse_task
 
 ROOT = Path(__file__).resolve().parents[1]
 HANG_SECONDS = 5.0

@@ -18,8 +18,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from skillbus.learning import learn
-from skillbus.task import load_task
+from skillbus.learn.loop import learn
+from skillbus.task.spec import load_task
 
 ROOT = Path(__file__).resolve().parents[1]
 REFERENCE = json.loads((ROOT / "tests/data/ideal_reference.json").read_text())

@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from skillbus.learners import (
+from skillbus.learn.algorithms import (
     ALGORITHMS,
     ILC,
     PI2,
@@ -24,7 +24,7 @@ from skillbus.learners import (
     exploration_factor,
     make_learner,
 )
-from skillbus.promp import BasisFunctions, ProMP, ViaPoint
+from skillbus.primitives.promp import BasisFunctions, ProMP, ViaPoint
 
 NEW = ("ilc", "cma-es", "pibb")
 N_BASIS, N_JOINTS, DURATION = 4, 2, 1.0
@@ -425,7 +425,7 @@ def test_learner_params_keep_the_v01_layout_at_the_defaults():
 
 
 def test_task_file_learner_table_takes_the_new_keys():
-    from skillbus.task import TaskError, parse_task
+    from skillbus.task.spec import TaskError, parse_task
 
     text = (ROOT / "tasks/paper_5_1.toml").read_text()
     extra = ('exploration = "promp"\ntolerance = 0.0005\nilc_gain = 0.8\n'
@@ -450,8 +450,8 @@ def test_task_file_learner_table_takes_the_new_keys():
 @pytest.mark.slow
 @pytest.mark.parametrize("algorithm, updates", [("ilc", 2), ("cma-es", 5), ("pibb", 5)])
 def test_short_run_on_the_ur5_lowers_the_via_point_error(algorithm, updates):
-    from skillbus.learning import learn
-    from skillbus.task import load_task
+    from skillbus.learn.loop import learn
+    from skillbus.task.spec import load_task
 
     task = load_task(ROOT / "tasks/paper_5_1.toml")
     result = learn(task, algorithm, seed=0, max_updates=updates)

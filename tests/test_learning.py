@@ -9,10 +9,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from skillbus.demos import DEMO_RATE, simulate_demos
-from skillbus.learning import imitate, learn, task_demos
-from skillbus.runs import CURVE_COLUMNS, read_curve, read_run
-from skillbus.task import load_task
+from skillbus.demos.formats import DEMO_RATE, simulate_demos
+from skillbus.learn.loop import imitate, learn, task_demos
+from skillbus.runs.folder import CURVE_COLUMNS, read_curve, read_run
+from skillbus.task.spec import load_task
 
 ROOT = Path(__file__).resolve().parents[1]
 TASK_5_1 = ROOT / "tasks" / "paper_5_1.toml"

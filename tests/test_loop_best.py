@@ -6,8 +6,8 @@ import json
 import numpy as np
 import pytest
 
-from skillbus.learning import learn
-from skillbus.task import load_task
+from skillbus.learn.loop import learn
+from skillbus.task.spec import load_task
 
 from .conftest import ROOT
 

@@ -1,9 +1,9 @@
 """The adapters between the library's values and the bus's messages.
 
-A roll-out becomes a Result in one place (skillbus.rollout.to_message) and comes back in
+A roll-out becomes a Result in one place (skillbus.bus.rollout_wire.to_message) and comes back in
 one place (from_message); a run's first status is Status.initial. These tests pin that
 the round trip through the wire is exact, so the learner's trust checks (which compare
-fingerprints, skillbus.dispatch) see the worker's numbers bit for bit.
+fingerprints, skillbus.bus.dispatch) see the worker's numbers bit for bit.
 """
 
 from __future__ import annotations
@@ -14,9 +14,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from skillbus.messages import STATUS_STATES, Result, Status, decode, encode
-from skillbus.rollout import fingerprint, from_message, rollout, to_message
-from skillbus.task import load_task
+from skillbus.bus.rollout_wire import from_message, to_message
+from skillbus.bus.wire import STATUS_STATES, Result, Status, decode, encode
+from skillbus.learn.rollout import fingerprint, rollout
+from skillbus.task.spec import load_task
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -1,4 +1,4 @@
-"""One numeric class per run (skillbus.fpenv; skillbus.dispatch, rule 10), on a real bus.
+"""One numeric class per run (skillbus.fpenv; skillbus.bus.dispatch, rule 10), on a real bus.
 
 A worker of another numeric class is not a liar: its roll-outs differ from the run's in
 the last bits because its kernels do. It gets no jobs, is named, and a run with only such
@@ -24,12 +24,12 @@ import numpy as np
 import pytest
 
 from skillbus import fpenv
-from skillbus.harness import OTHER_CLASS
-from skillbus.learning import keep_flags, learn, task_demos
-from skillbus.rollout import fingerprint, rollout
-from skillbus.runs import read_run
-from skillbus.status import collect_status, format_status
-from skillbus.transport import TransportConfig
+from skillbus.bus.status import collect_status, format_status
+from skillbus.bus.transport import TransportConfig
+from skillbus.learn.loop import keep_flags, learn, task_demos
+from skillbus.learn.rollout import fingerprint, rollout
+from skillbus.runs.folder import read_run
+from skillbus.testing.harness import OTHER_CLASS
 from skillbus_learner.checker import ReferenceChecker
 
 from .conftest import ROOT, wait_for
@@ -90,7 +90,7 @@ def test_a_learner_script_that_imported_numpy_first_checks_pinned_workers_withou
         "import sys\n"
         "from pathlib import Path\n"
         "import skillbus\n"
-        "from skillbus.transport import TransportConfig\n"
+        "from skillbus.bus.transport import TransportConfig\n"
         "from skillbus_learner.run import LearnConfig, run\n"
         "run(LearnConfig(task_path=Path(sys.argv[1]), algorithm='pi2', seed=0, updates=3, out=Path(sys.argv[2]),\n"
         "                progress=False, distributed=True, rerun=False,\n"

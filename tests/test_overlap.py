@@ -11,11 +11,11 @@ import json
 import numpy as np
 import pytest
 
-import skillbus.learning as loop
-from skillbus.bbo import CMAES, PIBB
-from skillbus.learners import ILC, PI2, BayesPI2, Conditioning
-from skillbus.learning import InProcessEvaluator, keep_flags, learn
-from skillbus.task import load_task
+import skillbus.learn.loop as loop
+from skillbus.learn.algorithms import ILC, PI2, BayesPI2, Conditioning
+from skillbus.learn.bbo import CMAES, PIBB
+from skillbus.learn.loop import InProcessEvaluator, keep_flags, learn
+from skillbus.task.spec import load_task
 
 from .conftest import ROOT
 

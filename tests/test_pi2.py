@@ -1,11 +1,11 @@
-"""Unit tests of skillbus.pi2 (Eqs. 6, 8, 9, 12, 13 and Algorithm 1)."""
+"""Unit tests of skillbus.learn.pi2 (Eqs. 6, 8, 9, 12, 13 and Algorithm 1)."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from skillbus.pi2 import (
+from skillbus.learn.pi2 import (
     control_costs,
     cost_to_go,
     pi2_update,
@@ -13,7 +13,7 @@ from skillbus.pi2 import (
     rollout_probabilities,
     time_average,
 )
-from skillbus.promp import BasisFunctions
+from skillbus.primitives.promp import BasisFunctions
 
 
 def small_phi(n_steps: int = 101, n_basis: int = 10, duration: float = 1.0) -> np.ndarray:

@@ -1,4 +1,4 @@
-"""Execution profiles (skillbus.profiles) on real PyBullet: task parsing, protective stops,
+"""Execution profiles (skillbus.robot.profiles) on real PyBullet: task parsing, protective stops,
 payload, servoj lag, determinism. No mocks.
 
 The commands are built by hand at the profile's control rate from the start pose of
@@ -17,12 +17,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from skillbus.costs import via_point_cost
-from skillbus.profiles import SimConfig, profile_defaults
-from skillbus.promp import BasisFunctions, fit_weights
-from skillbus.rollout import commanded_trajectory, rollout
-from skillbus.task import TaskError, load_task, parse_task
-from skillbus.ur5 import JOINT_NAMES, UR5Sim, servo_target
+from skillbus.learn.rollout import commanded_trajectory, rollout
+from skillbus.primitives.promp import BasisFunctions, fit_weights
+from skillbus.robot.profiles import SimConfig, profile_defaults
+from skillbus.robot.sim import JOINT_NAMES, UR5Sim, servo_target
+from skillbus.task.costs import via_point_cost
+from skillbus.task.spec import TaskError, load_task, parse_task
 
 ROOT = Path(__file__).resolve().parents[1]
 TASK_5_1 = ROOT / "tasks" / "paper_5_1.toml"
@@ -425,8 +425,8 @@ def test_ur_rollouts_are_bit_identical_across_processes(tmp_path):
         np.save(tmp_path / f"{p}.npy", w)
     script = (
         "import sys, numpy as np\n"
-        "from skillbus.task import load_task\n"
-        "from skillbus.rollout import rollout\n"
+        "from skillbus.task.spec import load_task\n"
+        "from skillbus.learn.rollout import rollout\n"
         f"for p in {UR_PROFILES!r}:\n"
         f"    r = rollout(load_task({str(TASK_5_1)!r}, profile=p), np.load({str(tmp_path)!r} + f'/{{p}}.npy'),\n"
         "                keep_execution=True)\n"

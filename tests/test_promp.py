@@ -1,11 +1,11 @@
-"""Unit tests of skillbus.promp: basis functions, ridge fit, distribution, conditioning."""
+"""Unit tests of skillbus.primitives.promp: basis functions, ridge fit, distribution, conditioning."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from skillbus.promp import (
+from skillbus.primitives.promp import (
     BasisFunctions,
     ProMP,
     ViaPoint,

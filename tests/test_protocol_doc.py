@@ -8,7 +8,7 @@ table, and every field a table lists is one the decoder knows.
 
 The task digest is rebuilt from the TOML text by following section 4 step by step, with
 the defaults read from the document's ```json task-layout``` block (not from
-skillbus.task), and compared with Task.digest() for every task file in tasks/, with and
+skillbus.task.spec), and compared with Task.digest() for every task file in tasks/, with and
 without a profile override, and for variants that exercise each rule.
 
     pytest tests/test_protocol_doc.py
@@ -29,10 +29,10 @@ import msgpack
 import numpy as np
 import pytest
 
-from skillbus import messages
-from skillbus.messages import EXECUTION_FIELDS, DemoItem, MessageError, decode, encode
-from skillbus.profiles import ProtectiveStop
-from skillbus.task import load_task, parse_task
+from skillbus.bus import wire as messages
+from skillbus.bus.wire import EXECUTION_FIELDS, DemoItem, MessageError, decode, encode
+from skillbus.robot.profiles import ProtectiveStop
+from skillbus.task.spec import load_task, parse_task
 
 ROOT = Path(__file__).resolve().parents[1]
 DOC = ROOT / "docs" / "protocol.md"
@@ -614,7 +614,7 @@ EXAMPLE_WEIGHTS = np.array(EXAMPLE_JOB["weights"]["data"])
 def session():
     """A real Zenoh session on its own (a peer with no router, no scouting): its gets and
     puts reach its own queryables and subscribers only."""
-    from skillbus.transport import TransportConfig, open_session
+    from skillbus.bus.transport import TransportConfig, open_session
 
     s = open_session(TransportConfig(mode="peer", connect=(), listen=("tcp/127.0.0.1:0",)))
     yield s
@@ -624,7 +624,7 @@ def session():
 def lone_worker(session, **changes):
     import threading
 
-    from skillbus.transport import TransportConfig
+    from skillbus.bus.transport import TransportConfig
     from skillbus_worker.worker import WorkerConfig, _Worker
 
     cfg = WorkerConfig(transport=TransportConfig(mode="peer", connect=()), **changes)
@@ -637,7 +637,7 @@ def results_of(session, run_id: str):
     """A subscriber on run_id's result key and the queue of the payloads it receives."""
     import queue
 
-    from skillbus.transport import keys
+    from skillbus.bus.transport import keys
 
     inbox: queue.Queue = queue.Queue()
     sub = session.declare_subscriber(keys.result(run_id), lambda s: inbox.put_nowait(s.payload.to_bytes()))
@@ -648,7 +648,7 @@ def results_of(session, run_id: str):
 def test_wrong_shape_ok_result_is_rejected_not_an_error_result(session):
     import time
 
-    from skillbus.messages import Result, Status
+    from skillbus.bus.wire import Result, Status
     from skillbus_learner.bus import BusConfig, BusEvaluator
 
     text = section_text("### What a mismatch does")
@@ -680,8 +680,8 @@ def test_wrong_shape_ok_result_is_rejected_not_an_error_result(session):
 def test_unserved_task_digest_fails_at_once(session):
     import time
 
-    from skillbus.task import TaskError
-    from skillbus.transport import keys
+    from skillbus.bus.transport import keys
+    from skillbus.task.spec import TaskError
 
     text = section_text("## 5. The task fetch")
     assert "**at once** when no queryable on the bus matches" in text
@@ -740,7 +740,7 @@ def test_map_keys_are_as_section_2_says():
 
 # 4. The session settings a client needs are the ones the services use.
 def test_session_settings_are_the_services():
-    from skillbus.transport import BUS_MAX_MESSAGE_BYTES, TransportConfig, zenoh_config
+    from skillbus.bus.transport import BUS_MAX_MESSAGE_BYTES, TransportConfig, zenoh_config
 
     rows = table_rows("### Sessions")
     conf = zenoh_config(TransportConfig())
@@ -805,7 +805,7 @@ def test_control_steps_table_is_the_library_rule():
         products.add(d * r % 1.0)
     assert 0.5 in products, "the table shows a tie"
     # A via-point past the last step: the task validates, its roll-outs cannot be costed.
-    from skillbus.costs import via_point_steps
+    from skillbus.task.costs import via_point_steps
 
     late = parse_task(edit(edit(EXAMPLE_TASK_BLOCK.text, "duration = 0.016", "duration = 0.02"),
                            "time = 0.008", "time = 0.02"))
@@ -816,14 +816,14 @@ def test_control_steps_table_is_the_library_rule():
     assert "n_steps = int(round(skill.duration * sim.control_rate)) + 1" in text
     assert "1.5 and 2.5 both become 2, 4.5 becomes 4" in text
     assert [round(x) for x in (1.5, 2.5, 4.5)] == [2, 2, 4]
-    from skillbus.task import MAX_CONTROL_STEPS
+    from skillbus.task.spec import MAX_CONTROL_STEPS
 
     assert f"exceeds {MAX_CONTROL_STEPS:,} does not validate" in text
 
 
 def test_promp_basis_is_the_library_basis():
-    from skillbus.promp import BASIS_OVERLAP, BasisFunctions, basis_width
-    from skillbus.rollout import commanded_trajectory
+    from skillbus.learn.rollout import commanded_trajectory
+    from skillbus.primitives.promp import BASIS_OVERLAP, BasisFunctions, basis_width
 
     text = section_text("### Weights, the ProMP basis and control steps")
     assert f"`promp.BASIS_OVERLAP` = {BASIS_OVERLAP:g}" in text
@@ -855,8 +855,8 @@ def test_promp_basis_is_the_library_basis():
 
 # 6. A job id is never re-used: the worker replays its stored answer whatever the weights.
 def test_a_reused_job_id_replays_the_old_answer(session):
-    from skillbus.messages import Job, Result, TaskBlob
-    from skillbus.transport import keys
+    from skillbus.bus.transport import keys
+    from skillbus.bus.wire import Job, Result, TaskBlob
     from skillbus_worker.worker import ANSWER_BYTES, ANSWERED_JOBS
 
     text = section_text("### `job` (")
@@ -884,9 +884,9 @@ def test_a_reused_job_id_replays_the_old_answer(session):
 
 # 9. How many jobs a worker queues: the same in section 8 and in docs/security.md.
 def test_queued_jobs_limit_is_the_workers(session):
-    from skillbus.dispatch import DispatchConfig
+    from skillbus.bus.dispatch import DispatchConfig
+    from skillbus.bus.wire import Job, Result
     from skillbus.errors import UsageError
-    from skillbus.messages import Job, Result
     from skillbus_worker.worker import MAX_BACKLOG, WorkerConfig
 
     limits = " ".join(row(table_rows("## 8. Limits"), "queued jobs")[1].split())
@@ -962,7 +962,7 @@ def test_floating_point_pinning_is_documented():
 
 # 10. How a run id is formed (services/learner/run.py: the base name of the run folder).
 def test_run_id_paragraph():
-    from skillbus.runs import default_run_dir
+    from skillbus.runs.folder import default_run_dir
 
     text = section_text("## 1. Transport")
     m = re.search(r"without `--out` the folder is `runs/<task name>_<algorithm>_s<seed>_<UTC time ([^>]+)>`", text)

@@ -1,5 +1,5 @@
 """`--ready-file`: a router, workers and a recorder as processes on 127.0.0.1 write it
-once they serve (not before), with the documented content (skillbus.ready), and remove
+once they serve (not before), with the documented content (skillbus.bus.ready), and remove
 it when they stop."""
 
 from __future__ import annotations
@@ -14,10 +14,10 @@ from pathlib import Path
 
 import pytest
 
+from skillbus.bus.ready import ReadyFile, read_ready_file
+from skillbus.bus.transport import TransportConfig, keys, open_session
 from skillbus.errors import UsageError
-from skillbus.harness import ServiceError, wait_for_subscriber
-from skillbus.ready import ReadyFile, read_ready_file
-from skillbus.transport import TransportConfig, keys, open_session
+from skillbus.testing.harness import ServiceError, wait_for_subscriber
 
 from .conftest import ROOT, free_port, wait_for
 

@@ -14,14 +14,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from skillbus.demo_io import RawDemo, read_demo_file, write_demo_file
-from skillbus.demo_store import DemoStore
-from skillbus.harness import wait_for_subscriber
-from skillbus.learning import imitate, task_demos
-from skillbus.messages import DemoItem, DemoReply, DemoUpload, JointState, StreamStop, decode, encode
-from skillbus.task import load_task
-from skillbus.transport import TransportConfig, keys, open_session, put
-from skillbus_recorder.client import RecorderClient, RecorderError, fetch_skill_demos
+from skillbus.bus.recorder_client import RecorderClient, RecorderError, fetch_skill_demos
+from skillbus.bus.transport import TransportConfig, keys, open_session, put
+from skillbus.bus.wire import DemoItem, DemoReply, DemoUpload, JointState, StreamStop, decode, encode
+from skillbus.demos.files import RawDemo, read_demo_file, write_demo_file
+from skillbus.demos.store import DemoStore
+from skillbus.learn.loop import imitate, task_demos
+from skillbus.task.spec import load_task
+from skillbus.testing.harness import wait_for_subscriber
 
 from .conftest import ROOT, wait_for
 
@@ -344,7 +344,7 @@ def test_two_imports_at_the_same_time_both_land(bus, tmp_path):
 
 def test_a_demo_stored_before_is_refused_unless_duplicates_are_allowed(tmp_path):
     """The store itself (no bus): the same samples again, later or under another skill."""
-    from skillbus.demo_store import DuplicateDemoError
+    from skillbus.demos.store import DuplicateDemoError
 
     t, q = smooth()
     raw = RawDemo(t=t, q=q, units="rad", source="rec_01.csv", fmt="csv", meta={})

@@ -10,9 +10,9 @@ import signal
 import numpy as np
 import pytest
 
-from skillbus.learning import learn, task_demos
-from skillbus.runs import read_curve, read_run
-from skillbus.task import load_task
+from skillbus.learn.loop import learn, task_demos
+from skillbus.runs.folder import read_curve, read_run
+from skillbus.task.spec import load_task
 
 from .conftest import ROOT, wait_for
 

@@ -11,11 +11,11 @@ import msgpack
 import numpy as np
 import pytest
 
-from skillbus.learning import learn, task_demos
-from skillbus.messages import Job, Result, TaskBlob, decode, encode
-from skillbus.runs import read_curve, read_run
-from skillbus.task import load_task
-from skillbus.transport import TransportConfig, keys, open_session, put, subscribe_to_queue
+from skillbus.bus.transport import TransportConfig, keys, open_session, put, subscribe_to_queue
+from skillbus.bus.wire import Job, Result, TaskBlob, decode, encode
+from skillbus.learn.loop import learn, task_demos
+from skillbus.runs.folder import read_curve, read_run
+from skillbus.task.spec import load_task
 from skillbus_learner.run import run_id_of
 
 from .conftest import ROOT, wait_for

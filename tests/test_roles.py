@@ -2,7 +2,7 @@
 
 Each identity of the configuration (learner, worker, recorder, cli, robot), and a
 "stranger" whose credentials are valid but who has no role, opens real Zenoh sessions
-and tries each action of the protocol on the keys of ``skillbus.transport.keys``: put,
+and tries each action of the protocol on the keys of ``skillbus.bus.transport.keys``: put,
 delete, subscribe, serve (a queryable), query, declare a liveliness token, list and watch
 the tokens. An action takes effect for exactly the identities docs/security.md names, and
 for no other. Identities come from user/password (the shipped file) or from the common
@@ -30,9 +30,7 @@ import numpy as np
 import pytest
 import zenoh
 
-from skillbus.runs import read_run
-from skillbus.task import load_task
-from skillbus.transport import (
+from skillbus.bus.transport import (
     TransportConfig,
     keys,
     open_session,
@@ -40,6 +38,8 @@ from skillbus.transport import (
     subscribe_liveliness_to_queue,
     subscribe_to_queue,
 )
+from skillbus.runs.folder import read_run
+from skillbus.task.spec import load_task
 
 from .conftest import ROOT, Services, free_port, wait_for
 
@@ -126,7 +126,7 @@ def _start_router(services: Services, config: Path) -> None:
 
 
 class Inbox:
-    """What a subscriber's callback enqueued (skillbus.transport), kept in arrival order."""
+    """What a subscriber's callback enqueued (skillbus.bus.transport), kept in arrival order."""
 
     def __init__(self) -> None:
         self.queue: queue.Queue = queue.Queue()
@@ -463,7 +463,7 @@ def test_the_shipped_files_agree():
 
 
 def test_a_whole_run_with_every_service_in_its_role(services, tmp_path):
-    from skillbus.learning import learn, task_demos
+    from skillbus.learn.loop import learn, task_demos
 
     configs = start_acl_router(services, tmp_path)
     endpoint = services.endpoint
@@ -496,7 +496,7 @@ def test_a_whole_run_with_every_service_in_its_role(services, tmp_path):
 def test_a_run_checked_by_a_remote_checker_in_its_role(services, tmp_path):
     """`skillbus checker` as the checker identity and `learn --checker` as the learner's:
     the rules of router-acl.json5 carry the checks, references and class announcements."""
-    from skillbus.learning import learn, task_demos
+    from skillbus.learn.loop import learn, task_demos
 
     configs = start_acl_router(services, tmp_path)
     as_ = lambda who: ("--config", str(configs[who]), "--connect", services.endpoint)

@@ -1,4 +1,4 @@
-"""Live joint states from ROS 2 over Zenoh (skillbus.ros2_live, `skillbus demos record --ros2`).
+"""Live joint states from ROS 2 over Zenoh (skillbus.demos.ros2, `skillbus demos record --ros2`).
 
 No ROS install: the publishers here reproduce what ROS 2 puts on Zenoh, byte for byte as
 ros2/rmw_zenoh's docs/design.md states it (commit 2feea92b2e423b74ae2a4c0171c56ac851db45af):
@@ -29,10 +29,11 @@ import zenoh
 import zenoh.ext as zext
 from rosbags.typesys import Stores, get_typestore
 
+from skillbus.bus.transport import TransportConfig, open_session, put
+from skillbus.bus.wire import JointState, encode
 from skillbus.cli import main as skillbus_main
-from skillbus.demo_io import DemoError, check_demo
-from skillbus.messages import JointState, encode
-from skillbus.ros2_live import (
+from skillbus.demos.files import DemoError, check_demo
+from skillbus.demos.ros2 import (
     FMT,
     HUMBLE_TYPE_HASH,
     JOINT_STATE_DDS,
@@ -44,9 +45,8 @@ from skillbus.ros2_live import (
     subscription_key,
     topic_key,
 )
-from skillbus.rosbag_io import JOINT_STATE
-from skillbus.transport import TransportConfig, open_session, put
-from skillbus.ur5_model import JOINT_NAMES
+from skillbus.demos.rosbag import JOINT_STATE
+from skillbus.robot.model import JOINT_NAMES
 from skillbus_recorder.client import RecorderClient
 
 from .conftest import wait_for

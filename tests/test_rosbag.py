@@ -1,4 +1,4 @@
-"""Demonstrations from ROS bags (skillbus.rosbag_io and `skillbus demos import BAG`).
+"""Demonstrations from ROS bags (skillbus.demos.rosbag and `skillbus demos import BAG`).
 
 Every bag is written into tmp_path with rosbags' own writers, the way `ros2 bag record`
 (sqlite3 and MCAP storage) and `rosbag record` (ROS 1) write them: JointState messages
@@ -21,9 +21,11 @@ from rosbags.rosbag2 import CompressionFormat, CompressionMode, StoragePlugin
 from rosbags.rosbag2 import Writer as Writer2
 from rosbags.typesys import Stores, get_typestore
 
+from skillbus.bus.recorder_client import RecorderClient
+from skillbus.bus.transport import TransportConfig, open_session
 from skillbus.cli import main as skillbus_main
-from skillbus.demo_io import DemoError, check_demo
-from skillbus.rosbag_io import (
+from skillbus.demos.files import DemoError, check_demo
+from skillbus.demos.rosbag import (
     DEFAULT_REST_DURATION,
     DEFAULT_REST_SPEED,
     JOINT_STATE,
@@ -34,9 +36,7 @@ from skillbus.rosbag_io import (
     read_joint_states,
     rest_pieces,
 )
-from skillbus.transport import TransportConfig, open_session
-from skillbus.ur5_model import JOINT_NAMES
-from skillbus_recorder.client import RecorderClient
+from skillbus.robot.model import JOINT_NAMES
 
 START = np.array([0.2, -1.8, 1.6, -1.4, -0.6, -0.3])
 GOAL = np.array([1.2, -1.0, 0.9, -0.6, -0.3, 0.3])

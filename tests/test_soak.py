@@ -11,10 +11,10 @@ import time
 import numpy as np
 import pytest
 
-from skillbus.messages import Status
-from skillbus.rollout import rollout
-from skillbus.task import parse_task
-from skillbus.transport import TransportConfig, open_session
+from skillbus.bus.transport import TransportConfig, open_session
+from skillbus.bus.wire import Status
+from skillbus.learn.rollout import rollout
+from skillbus.task.spec import parse_task
 from skillbus_learner.bus import BusConfig, BusEvaluator
 
 from .conftest import ROOT, wait_for
@@ -82,10 +82,10 @@ def test_soak_16_workers_10000_rollouts(services, tmp_path):
 def test_floods_of_maximal_messages_leave_router_and_worker_memory_flat(services):
     """Rounds of messages at the library's size limit (16 MiB) on a worker's job key, and
     one over the bus's limit per round: the router drops the oversized one (its
-    transport's max_message_size, set by skillbus.transport), the worker refuses the
+    transport's max_message_size, set by skillbus.bus.transport), the worker refuses the
     rest, and neither process grows after the first rounds."""
-    from skillbus.messages import LIMITS
-    from skillbus.transport import BUS_MAX_MESSAGE_BYTES, keys, put
+    from skillbus.bus.transport import BUS_MAX_MESSAGE_BYTES, keys, put
+    from skillbus.bus.wire import LIMITS
 
     endpoint = services.router()
     router = services.procs[0][0]
@@ -117,7 +117,7 @@ def test_floods_of_maximal_messages_leave_router_and_worker_memory_flat(services
         assert router.poll() is None and worker.poll() is None
         print(f"RSS (router, worker) MB per round: {[(round(a), round(b)) for a, b in memory]}")
         # Bounded after warm-up (rounds 0-2). The worker trims its heaps after each large
-        # message (skillbus.transport.release_memory): without that, what it kept between
+        # message (skillbus.bus.transport.release_memory): without that, what it kept between
         # rounds swung by up to five 16 MiB messages (191-267 MB over 30 rounds, no trend),
         # with it the floor is flat (154-155 MB measured). So: every later floor within one
         # message of the warm-up floors, every sample within one round of messages of the

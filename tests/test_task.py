@@ -1,4 +1,4 @@
-"""Unit tests of skillbus.task: the task files and their validation."""
+"""Unit tests of skillbus.task.spec: the task files and their validation."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from skillbus.task import SCHEMA_VERSION, Task, TaskError, load_task, parse_served_task, parse_task
+from skillbus.task.spec import SCHEMA_VERSION, Task, TaskError, load_task, parse_served_task, parse_task
 
 TASKS = Path(__file__).resolve().parents[1] / "tasks"
 TEXT_5_1 = (TASKS / "paper_5_1.toml").read_text()

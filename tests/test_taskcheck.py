@@ -1,4 +1,4 @@
-"""`skillbus check` in the library (skillbus.taskcheck): each rule finds what it is for.
+"""`skillbus check` in the library (skillbus.learn.check): each rule finds what it is for.
 
 Every pose is checked on the real PyBullet model of the UR5; each case changes one thing
 in the paper's task and expects exactly that problem.
@@ -12,9 +12,9 @@ import numpy as np
 import pytest
 
 from skillbus.cli import main
-from skillbus.task import parse_task
-from skillbus.taskcheck import check_task, velocity_limits
-from skillbus.ur5_model import JOINT_NAMES, joint_limits
+from skillbus.learn.check import check_task, velocity_limits
+from skillbus.robot.model import JOINT_NAMES, joint_limits
+from skillbus.task.spec import parse_task
 
 ROOT = Path(__file__).resolve().parents[1]
 SOURCE = (ROOT / "tasks" / "paper_5_1.toml").read_text()

@@ -14,9 +14,9 @@ import time
 import numpy as np
 import pytest
 
+from skillbus.bus.transport import TransportConfig, keys, open_session, put, subscribe_to_queue
+from skillbus.bus.wire import Credit, Job, Result, decode, encode
 from skillbus.fpenv import numeric_class
-from skillbus.messages import Credit, Job, Result, decode, encode
-from skillbus.transport import TransportConfig, keys, open_session, put, subscribe_to_queue
 from skillbus_learner.run import run_id_of
 
 from .conftest import wait_for
@@ -123,8 +123,8 @@ def test_a_worker_whose_costs_are_subtly_wrong_is_quarantined(services, task, tm
     services.worker("honest")
 
     def subtle(job: Job) -> dict:  # costs scaled by a factor depending on the weights
-        from skillbus.rollout import rollout
-        from skillbus.task import load_task
+        from skillbus.learn.rollout import rollout
+        from skillbus.task.spec import load_task
 
         r = rollout(load_task(TASK), job.weights)
         scale = 1.0 + 1e-9 * float(np.abs(job.weights).sum())

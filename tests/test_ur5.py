@@ -11,9 +11,9 @@ import numpy as np
 import pybullet
 import pytest
 
-from skillbus.rollout import commanded_trajectory, rollout
-from skillbus.task import load_task
-from skillbus.ur5 import JOINT_NAMES, UR5Sim, joint_limits, urdf_path
+from skillbus.learn.rollout import commanded_trajectory, rollout
+from skillbus.robot.sim import JOINT_NAMES, UR5Sim, joint_limits, urdf_path
+from skillbus.task.spec import load_task
 
 ROOT = Path(__file__).resolve().parents[1]
 TASK = ROOT / "tasks" / "paper_5_1.toml"
@@ -32,7 +32,7 @@ def task():
 
 def _weights(task, seed: int) -> np.ndarray:
     """A smooth min-jerk-like policy around the skill plus seeded noise: no demos needed."""
-    from skillbus.promp import BasisFunctions, fit_weights
+    from skillbus.primitives.promp import BasisFunctions, fit_weights
 
     t = task.time_grid()
     s = t / task.skill.duration
@@ -99,8 +99,8 @@ def test_rollout_is_bit_identical_across_processes(task, tmp_path):
     np.save(tmp_path / "w.npy", w)
     script = (
         "import sys, numpy as np\n"
-        "from skillbus.task import load_task\n"
-        "from skillbus.rollout import rollout\n"
+        "from skillbus.task.spec import load_task\n"
+        "from skillbus.learn.rollout import rollout\n"
         f"r = rollout(load_task({str(TASK)!r}), np.load({str(tmp_path / 'w.npy')!r}), keep_execution=True)\n"
         "np.save(sys.argv[1], np.concatenate([r.cost.per_step, r.execution.q.ravel()]))\n"
     )
@@ -151,7 +151,7 @@ def test_check_configuration_finds_self_collision(sim):
     assert sim.check_configuration(folded)["self_collisions"]
 
 
-_PATHS = ("from skillbus.ur5_model import payload_urdf, resolved_urdf; "
+_PATHS = ("from skillbus.robot.model import payload_urdf, resolved_urdf; "
           "print(resolved_urdf()); print(payload_urdf(1.2, (0.0, 0.0, 0.05)))")
 
 
@@ -168,7 +168,7 @@ def test_model_files_are_shared_by_processes_and_none_is_left_per_process(tmp_pa
     assert sorted(p.name for p in tmp_path.rglob("*")) == sorted([folder.name, Path(plain).name, Path(payload).name])
     assert folder.stat().st_mode & 0o777 == 0o700
     # Removed behind a process's back (a /tmp cleaner), the file is written again.
-    code = "import os; from skillbus.ur5_model import resolved_urdf as r; p = r(); os.unlink(p); assert r() == p; print(open(p).read()[:5])"
+    code = "import os; from skillbus.robot.model import resolved_urdf as r; p = r(); os.unlink(p); assert r() == p; print(open(p).read()[:5])"
     again = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120)
     assert again.returncode == 0 and again.stdout.startswith("<"), again.stderr
 

@@ -16,8 +16,8 @@ import rerun.blueprint as rrb
 import rerun.urdf as rru
 from scipy.spatial.transform import Rotation
 
-from skillbus.ur5_model import JOINT_NAMES, resolved_urdf
-from skillbus.viz import ROBOT_FRAME, blueprint, joint_transforms
+from skillbus.robot.model import JOINT_NAMES, resolved_urdf
+from skillbus.runs.viz import ROBOT_FRAME, blueprint, joint_transforms
 
 from .conftest import ROOT, free_port
 

@@ -10,7 +10,7 @@
     (Rerun detaches it) and has the whole recording, asked through
     ``rerun.experimental.ViewerClient``; its UR5 view has no reports (the warning icon).
 
-Both use Rerun's fixed ports (gRPC 9876, web viewer 9090, skillbus.viz.GRPC_PORT/WEB_PORT:
+Both use Rerun's fixed ports (gRPC 9876, web viewer 9090, skillbus.runs.viz.GRPC_PORT/WEB_PORT:
 the CLI has no option for them) and skip when one is taken. They need Debian's packages
 chromium (a), xvfb and mesa-vulkan-drivers (b: lavapipe, the viewer's software renderer),
 and skip without them. Every process started here is killed, with its group, at the end.
@@ -36,7 +36,7 @@ from pathlib import Path
 
 import pytest
 
-from skillbus.viz import GRPC_PORT, WEB_PORT
+from skillbus.runs.viz import GRPC_PORT, WEB_PORT
 
 from .conftest import ROOT, free_port, wait_for
 
@@ -55,7 +55,7 @@ STATE_JS = """(() => { const h = window._handle; if (!h) return null;
   let s = ''; for (const b of h.viewer_state()) s += (b >= 32 && b < 127) ? String.fromCharCode(b) : '|';
   return s; })()"""
 
-# Pixels of the run's colour (bayes-pi2, skillbus.viz._COLORS) below the top bar, where the
+# Pixels of the run's colour (bayes-pi2, skillbus.runs.viz._COLORS) below the top bar, where the
 # orange "Software rasterizer" badge is: the joint trajectories and the flange path.
 COUNT_JS = """(async (png) => {
   const img = await createImageBitmap(await (await fetch('data:image/png;base64,' + png)).blob());

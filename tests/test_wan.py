@@ -1,4 +1,4 @@
-"""The rollout service over an emulated wide-area link (skillbus.wanlab).
+"""The rollout service over an emulated wide-area link (skillbus.testing.wanlab).
 
 Workers and `skillbus status` run in network namespaces behind a delay line of a given
 round trip; the router, learner and local workers on this machine. Needs root: skipped,
@@ -17,10 +17,10 @@ import time
 import numpy as np
 import pytest
 
-from skillbus.learning import learn, task_demos
-from skillbus.runs import read_curve, read_run
-from skillbus.task import load_task
-from skillbus.wanlab import Wan, unavailable
+from skillbus.learn.loop import learn, task_demos
+from skillbus.runs.folder import read_curve, read_run
+from skillbus.task.spec import load_task
+from skillbus.testing.wanlab import Wan, unavailable
 
 from .conftest import ROOT, wait_for
 

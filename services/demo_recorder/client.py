@@ -16,7 +16,7 @@ any machine. Files are read and checked here first (a bad file is reported befor
 anything is sent) and checked again by the recorder, which stores an import all or
 nothing.
 
-Recording from ROS 2 (`--ros2 TOPIC`, skillbus.ros2_live) needs no ROS install: the
+Recording from ROS 2 (`--ros2 TOPIC`, skillbus.demos.ros2) needs no ROS install: the
 session subscribes to the sensor_msgs/JointState topic as ROS 2 puts it on Zenoh, either
 through rmw_zenoh (`--wire rmw_zenoh`, the default: key `<domain>/<topic>/<type>/<hash>`
 with any hash, so Humble and Jazzy publishers both match; CDR payload; the 33-byte
@@ -33,7 +33,6 @@ and stored like any other recording (docs/demos.md, "Live ROS 2 topics").
 from __future__ import annotations
 
 import argparse
-import builtins
 import logging
 import os
 import queue
@@ -42,12 +41,21 @@ import threading
 import time
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Callable, Iterator, Sequence
+from typing import Callable, Iterator
 
 import numpy as np
 
-from skillbus.demo_convert import item_from_raw, raw_from_demo, raw_from_item
-from skillbus.demo_io import (
+from skillbus.bus.demo_wire import raw_from_demo, raw_from_item
+from skillbus.bus.recorder_client import RecorderClient
+from skillbus.bus.transport import add_transport_args, open_session, subscribe_to_queue, transport_from_args
+from skillbus.bus.wire import (
+    DemoReply,
+    JointState,
+    MessageError,
+    StreamStop,
+    decode,
+)
+from skillbus.demos.files import (
     FORMATS,
     UNITS,
     WRITE_FORMATS,
@@ -58,22 +66,10 @@ from skillbus.demo_io import (
     to_radians,
     write_demo_file,
 )
-from skillbus.demos import Demonstration, simulate_demos
-from skillbus.errors import SkillbusError
-from skillbus.messages import (
-    DemoItem,
-    DemoQuery,
-    DemoReply,
-    DemoUpload,
-    JointState,
-    MessageError,
-    StreamStop,
-    decode,
-    encode,
-)
-from skillbus.ros2_live import STAMPS as LIVE_STAMPS
-from skillbus.ros2_live import WIRES, normalize_topic, record_ros2
-from skillbus.rosbag_io import (
+from skillbus.demos.formats import simulate_demos
+from skillbus.demos.ros2 import STAMPS as LIVE_STAMPS
+from skillbus.demos.ros2 import WIRES, normalize_topic, record_ros2
+from skillbus.demos.rosbag import (
     DEFAULT_REST_DURATION,
     DEFAULT_REST_SPEED,
     DEFAULT_TOPIC,
@@ -83,57 +79,12 @@ from skillbus.rosbag_io import (
     parse_range,
     read_bag_demos,
 )
-from skillbus.task import load_task
-from skillbus.transport import add_transport_args, keys, open_session, subscribe_to_queue, transport_from_args
-from skillbus.ur5_model import N_JOINTS
+from skillbus.robot.model import N_JOINTS
+from skillbus.task.spec import load_task
 
-__all__ = ["RecorderClient", "RecorderError", "add_arguments", "run_command", "fetch_skill_demos"]
+__all__ = ["add_arguments", "run_command"]
 
 log = logging.getLogger("skillbus.demos")
-
-
-class RecorderError(SkillbusError, RuntimeError):
-    """The recorder refused a request or did not answer."""
-
-
-class RecorderClient:
-    """Requests to the recorder over a Zenoh session."""
-
-    def __init__(self, session, timeout: float = 30.0) -> None:
-        self.session = session
-        self.timeout = timeout
-
-    def _ask(self, key: str, msg) -> DemoReply:
-        for reply in self.session.get(key, payload=encode(msg), timeout=self.timeout):
-            if reply.ok is None:
-                continue
-            try:
-                answer = decode(reply.ok.payload.to_bytes(), DemoReply)
-            except MessageError as exc:
-                raise RecorderError(f"the recorder's reply on {key} is malformed: {exc}") from None
-            if not answer.ok:
-                raise RecorderError(answer.error)
-            return answer
-        raise RecorderError(f"no recorder answered on {key} within {self.timeout:.0f} s; start one with `skillbus recorder`")
-
-    def upload(self, skill: str, raws: Sequence[RawDemo], allow_duplicate: bool = False) -> DemoReply:
-        return self._ask(keys.demos_add, DemoUpload(skill, tuple(item_from_raw(r) for r in raws), allow_duplicate))
-
-    def list(self, skill: str = "") -> DemoReply:
-        return self._ask(keys.demos_list, DemoQuery(skill=skill))
-
-    # builtins.list: within the class, ``list`` is the method above.
-    def get(self, ids: Sequence[int] = (), skill: str = "") -> builtins.list[DemoItem]:
-        return list(self._ask(keys.demos_get, DemoQuery(skill=skill, ids=tuple(ids))).demos)
-
-    def delete(self, ids: Sequence[int]) -> DemoReply:
-        return self._ask(keys.demos_delete, DemoQuery(ids=tuple(ids)))
-
-
-def fetch_skill_demos(session, skill: str) -> list[Demonstration]:
-    """The skill's demonstrations from the recorder, checked, in radians, time from 0."""
-    items = RecorderClient(session).get(skill=skill)
-    return [check_demo(raw_from_item(item)).demo for item in items]
 
 
 # ---------------------------------------------------------------------- CLI
@@ -305,7 +256,7 @@ def _ros2_domain(args: argparse.Namespace) -> int:
 
 
 def _record_ros2(session, args: argparse.Namespace) -> tuple[RawDemo, list[str]]:
-    """A demonstration from a ROS 2 topic (skillbus.ros2_live) until Ctrl-C, --idle-stop or --max-seconds."""
+    """A demonstration from a ROS 2 topic (skillbus.demos.ros2) until Ctrl-C, --idle-stop or --max-seconds."""
     stop = threading.Event()
     previous = signal.signal(signal.SIGINT, lambda *_: stop.set())
     try:

@@ -4,7 +4,7 @@
     skillbus recorder --db /srv/skillbus/demos.sqlite --connect tcp/10.0.0.5:7447
 
 It answers queries on skillbus/demos/{add,list,get,delete} and stores the uploads put on
-skillbus/demos/ingest. Every upload is validated (skillbus.demo_io.check_demo) before
+skillbus/demos/ingest. Every upload is validated (skillbus.demos.files.check_demo) before
 anything is stored, and stored in one transaction: all of its demonstrations or none.
 SQLite is used from the service's main thread only; Zenoh's threads only enqueue.
 """
@@ -19,12 +19,9 @@ import threading
 from dataclasses import dataclass
 from pathlib import Path
 
-from skillbus.demo_convert import demo_from_raw, item_from_stored, raw_from_item
-from skillbus.demo_io import DemoError, check_demo, compare_to_skill
-from skillbus.demo_store import DemoStore, StoreError
-from skillbus.messages import DemoQuery, DemoReply, DemoUpload, MessageError, decode, encode
-from skillbus.ready import ReadyFile, add_ready_file_arg
-from skillbus.transport import (
+from skillbus.bus.demo_wire import demo_from_raw, item_from_stored, raw_from_item
+from skillbus.bus.ready import ReadyFile, add_ready_file_arg
+from skillbus.bus.transport import (
     TransportConfig,
     add_transport_args,
     keys,
@@ -32,6 +29,9 @@ from skillbus.transport import (
     subscribe_to_queue,
     transport_from_args,
 )
+from skillbus.bus.wire import DemoQuery, DemoReply, DemoUpload, MessageError, decode, encode
+from skillbus.demos.files import DemoError, check_demo, compare_to_skill
+from skillbus.demos.store import DemoStore, StoreError
 
 __all__ = ["RecorderConfig", "add_arguments", "config_from_args", "run"]
 
@@ -42,12 +42,12 @@ DEFAULT_DB = Path("data/demos.sqlite")
 @dataclass(frozen=True)
 class RecorderConfig:
     """A `skillbus recorder` invocation; ``insert_delay``: the store's fault injection for
-    tests (skillbus.demo_store.DemoStore), 0 otherwise."""
+    tests (skillbus.demos.store.DemoStore), 0 otherwise."""
 
     transport: TransportConfig
     db: Path = DEFAULT_DB
     insert_delay: float = 0.0
-    ready_file: Path | None = None  # skillbus.ready: written once it serves
+    ready_file: Path | None = None  # skillbus.bus.ready: written once it serves
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

@@ -1,7 +1,7 @@
 """The learner's side of the rollout service: a batch of weights out, results back.
 
 :class:`BusEvaluator` implements the loop's Evaluator over Zenoh as a thin adapter of
-the sans-I/O dispatcher (skillbus.dispatch, whose docstring lists every rule: credits,
+the sans-I/O dispatcher (skillbus.bus.dispatch, whose docstring lists every rule: credits,
 liveliness, windows, placement, deadlines, backup tasks, acceptance, trust). The adapter
 only translates: Zenoh messages into the dispatcher's events, its actions into puts
 (``Send``), the learner's own reference roll-outs (``Verify``, in a child process or a
@@ -28,14 +28,15 @@ from typing import Sequence
 
 import numpy as np
 
-from skillbus.dispatch import DispatchConfig, Dispatcher, Fail, Quarantine, Send, Verify
+from skillbus.bus.dispatch import DispatchConfig, Dispatcher, Fail, Quarantine, Send, Verify
+from skillbus.bus.rollout_wire import from_message
+from skillbus.bus.transport import keys, put, serve_queries, subscribe_liveliness_to_queue, subscribe_to_queue
+from skillbus.bus.wire import Credit, Job, MessageError, Result, Status, TaskBlob, decode, encode
 from skillbus.errors import SkillbusError, UsageError
 from skillbus.fpenv import numeric_class as own_numeric_class
-from skillbus.messages import Credit, Job, MessageError, Result, Status, TaskBlob, decode, encode
-from skillbus.rollout import RolloutResult, fingerprint, from_message
-from skillbus.task import Task
-from skillbus.transport import keys, put, serve_queries, subscribe_liveliness_to_queue, subscribe_to_queue
-from skillbus.ur5_model import N_JOINTS
+from skillbus.learn.rollout import RolloutResult, fingerprint
+from skillbus.robot.model import N_JOINTS
+from skillbus.task.spec import Task
 
 from .checker import ReferenceChecker, RemoteChecker
 
@@ -112,7 +113,7 @@ class BusConfig:
         Seconds between status messages while a batch is running.
     verify_first, verify_rate : int, float
         Trust by determinism: each worker's first results checked, then this share
-        (skillbus.dispatch.DispatchConfig).
+        (skillbus.bus.dispatch.DispatchConfig).
     backup_tasks : bool
         Idle workers duplicate the slowest outstanding roll-outs of a batch.
     checker : str or None

@@ -1,7 +1,7 @@
 """The run's reference roll-outs: trust checks, corroborated errors, and its numeric class.
 
 The dispatcher checks a worker's result by rolling the same weights out where it is
-trusted (skillbus.dispatch, rules 7 and 8), and a run's numeric class is that checker's
+trusted (skillbus.bus.dispatch, rules 7 and 8), and a run's numeric class is that checker's
 (rule 10): only workers of that class get its jobs. Two checkers, one interface:
 
 - :class:`ReferenceChecker`, the default: a child process of the learner. A roll-out is
@@ -39,11 +39,12 @@ from multiprocessing.connection import Connection
 from typing import Any
 
 import skillbus  # noqa: F401  (pins the floating point before numpy loads: this is the child's entry too)
-from skillbus.messages import Credit, Job, MessageError, Result, decode, encode
-from skillbus.rollout import check_finite, from_message, rollout, simulator
-from skillbus.task import Task, TaskError, parse_served_task
-from skillbus.transport import keys, put, subscribe_liveliness_to_queue, subscribe_to_queue
-from skillbus.ur5_model import N_JOINTS
+from skillbus.bus.rollout_wire import from_message
+from skillbus.bus.transport import keys, put, subscribe_liveliness_to_queue, subscribe_to_queue
+from skillbus.bus.wire import Credit, Job, MessageError, Result, decode, encode
+from skillbus.learn.rollout import check_finite, rollout, simulator
+from skillbus.robot.model import N_JOINTS
+from skillbus.task.spec import Task, TaskError, parse_served_task
 
 __all__ = ["CHECKER_NICE", "ReferenceChecker", "RemoteChecker"]
 

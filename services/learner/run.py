@@ -23,14 +23,14 @@ from pathlib import Path
 
 import numpy as np
 
+from skillbus.bus.transport import TransportConfig, add_transport_args, open_session, transport_from_args
+from skillbus.bus.wire import Status
 from skillbus.errors import UsageError
-from skillbus.learners import ALGORITHMS
-from skillbus.learning import InProcessEvaluator, LearnResult, learn
-from skillbus.messages import Status
-from skillbus.profiles import PROFILES
-from skillbus.runs import RunWriter, default_run_dir
-from skillbus.task import Task, load_task
-from skillbus.transport import TransportConfig, add_transport_args, open_session, transport_from_args
+from skillbus.learn.algorithms import ALGORITHMS
+from skillbus.learn.loop import InProcessEvaluator, LearnResult, learn
+from skillbus.robot.profiles import PROFILES
+from skillbus.runs.folder import RunWriter, default_run_dir
+from skillbus.task.spec import Task, load_task
 
 from .bus import BusConfig, BusEvaluator
 
@@ -175,7 +175,7 @@ class _RunViz:
     """The learner's Rerun logging: everything it needs beyond the curve row."""
 
     def __init__(self, cfg: LearnConfig, task: Task, out: Path, demos) -> None:
-        from skillbus.viz import RunLogger, VizConfig
+        from skillbus.runs.viz import RunLogger, VizConfig
 
         self.task = task
         self.t = task.time_grid()
@@ -183,13 +183,13 @@ class _RunViz:
             VizConfig(save=out / "recording.rrd", connect=cfg.rerun_connect, spawn=cfg.rerun_spawn, serve=cfg.rerun_serve),
             out.name, cfg.algorithm,
         )
-        from skillbus.cartesian import Kinematics, via_point_tool_targets
+        from skillbus.task.cartesian import Kinematics, via_point_tool_targets
 
         self.kin = Kinematics(task.tool.tcp_offset)  # flange path, tool targets and errors
         self.via_targets = via_point_tool_targets(task, self.kin)
 
     def setup(self, demos) -> None:
-        from skillbus.learning import imitate
+        from skillbus.learn.loop import imitate
 
         via_q = np.array([v.q for v in self.task.via_points])
         labels = [f"via-point {i}" + (" (Cartesian)" if t is not None else "")
@@ -198,13 +198,13 @@ class _RunViz:
                               via_q, self.via_targets, labels)
 
     def update(self, row: dict, mean_result, batch: np.ndarray, evaluator) -> None:
-        from skillbus.rollout import commanded_trajectory
+        from skillbus.learn.rollout import commanded_trajectory
 
         q = mean_result.execution.q
         flange, _ = self.kin.sim.flange_pose(q[::8])  # every 8th step (64 ms): a smooth path at an eighth of the cost
         rollouts = np.array([commanded_trajectory(self.task, w)[0] for w in batch]) if len(batch) else None
         status = getattr(evaluator, "status", None)
-        from skillbus.cartesian import via_tool_errors
+        from skillbus.task.cartesian import via_tool_errors
 
         ex = mean_result.execution
         _, reached, _ = via_tool_errors(self.task, ex.q, ex.qd, self.kin)
@@ -220,7 +220,7 @@ class _RunViz:
 
 def _check_demos(task: Task, demos, accept: bool) -> None:
     """Recorded demos must fit the task (start, goal, duration, count), or be accepted explicitly."""
-    from skillbus.demo_fit import require_demos_fit
+    from skillbus.demos.fit import require_demos_fit
 
     report = require_demos_fit(task, demos, accept=accept)
     for line in report.messages():
@@ -228,12 +228,12 @@ def _check_demos(task: Task, demos, accept: bool) -> None:
 
 
 def _solve_cartesian(task: Task, demos, writer: RunWriter) -> Task:
-    """The task with its Cartesian via-points solved (skillbus.cartesian), recorded in the
+    """The task with its Cartesian via-points solved (skillbus.task.cartesian), recorded in the
     run folder; a task whose Cartesian via-points carry joints has them checked."""
     if not task.has_cartesian:
         return task
-    from skillbus.cartesian import check_task_targets, resolve_task
-    from skillbus.learning import imitate
+    from skillbus.learn.loop import imitate
+    from skillbus.task.cartesian import check_task_targets, resolve_task
 
     if task.resolved:  # given with q, or a resumed run's solved task.toml
         for problem in check_task_targets(task):
@@ -253,7 +253,7 @@ def _final_arrays(task: Task, result: LearnResult) -> dict[str, np.ndarray]:
     ex, q_commanded, best_weights = result.final.execution, result.final.q_commanded, result.best_weights
     if ex is None or q_commanded is None or best_weights is None:  # learn() always sets the three
         raise RuntimeError("the learning result lacks the final execution or the best weights")
-    from skillbus.cartesian import Kinematics, via_tool_errors
+    from skillbus.task.cartesian import Kinematics, via_tool_errors
 
     via_q = np.array([v.q for v in task.via_points])
     with Kinematics(task.tool.tcp_offset) as kin:  # one kinematic model for every position below
@@ -285,7 +285,7 @@ def _final_arrays(task: Task, result: LearnResult) -> dict[str, np.ndarray]:
 
 def _resume(cfg: LearnConfig, out: Path) -> tuple[LearnConfig, Task, RunWriter, dict, list]:
     """What the interrupted run folder ``out`` holds: its config, task, writer, checkpoint, demos."""
-    from skillbus.demos import Demonstration
+    from skillbus.demos.formats import Demonstration
 
     writer = RunWriter(out)
     checkpoint = writer.read_checkpoint()
@@ -346,14 +346,14 @@ def run(cfg: LearnConfig) -> Path:
         if cfg.distributed or (cfg.demos == "recorder" and demos is None):
             session = open_session(cfg.transport)
         if cfg.demos == "recorder" and demos is None:
-            from skillbus_recorder.client import fetch_skill_demos
+            from skillbus.bus.recorder_client import fetch_skill_demos
 
             demos = fetch_skill_demos(session, task.skill.name)
             _check_demos(task, demos, cfg.accept_demos)
             print(f"imitating {len(demos)} demonstration(s) of skill {task.skill.name} from the recorder",
                   file=sys.stderr)
         if demos is None:
-            from skillbus.learning import task_demos
+            from skillbus.learn.loop import task_demos
 
             demos = task_demos(task)
         # Cartesian via-points are solved against the ProMP of these demos, before any
@@ -400,7 +400,7 @@ def run(cfg: LearnConfig) -> Path:
             bus_stats["workers"] = evaluator.workers
             bus_stats["run_id"] = evaluator.run_id
             bus_stats["results_by_worker"] = evaluator.results_by_worker
-            # One numeric class per run (skillbus.dispatch, rule 10): its checker's; the
+            # One numeric class per run (skillbus.bus.dispatch, rule 10): its checker's; the
             # workers' own, and those of another class, which got no job.
             bus_stats["numeric_class"] = evaluator.numeric_class
             bus_stats["checker"] = evaluator.checker_info

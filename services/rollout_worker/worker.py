@@ -16,7 +16,7 @@ workers of that class, on machines unlike the learner's, can serve the run.
 
 ``-n N`` starts N worker processes with the spawn method (PyBullet does not survive a
 fork); they stop when the parent stops or dies. With ``--ready-file PATH`` each process
-tells the parent when it serves, and the parent writes PATH (skillbus.ready) once all N
+tells the parent when it serves, and the parent writes PATH (skillbus.bus.ready) once all N
 do: PATH means every one of them serves. It is removed while a crashed process's
 replacement starts, and written again, with the new worker id, once it serves.
 """
@@ -40,14 +40,9 @@ from typing import Callable
 
 import msgpack
 
-from skillbus.errors import UsageError
-from skillbus.fpenv import describe as describe_float
-from skillbus.fpenv import numeric_class
-from skillbus.messages import LIMITS, Credit, Job, MessageError, Result, TaskBlob, decode, encode
-from skillbus.ready import ReadyFile, add_ready_file_arg
-from skillbus.rollout import check_finite, rollout, to_message
-from skillbus.task import Task, TaskError, parse_served_task
-from skillbus.transport import (
+from skillbus.bus.ready import ReadyFile, add_ready_file_arg
+from skillbus.bus.rollout_wire import to_message
+from skillbus.bus.transport import (
     LARGE_MESSAGE_BYTES,
     TransportConfig,
     add_transport_args,
@@ -57,6 +52,12 @@ from skillbus.transport import (
     release_memory,
     transport_from_args,
 )
+from skillbus.bus.wire import LIMITS, Credit, Job, MessageError, Result, TaskBlob, decode, encode
+from skillbus.errors import UsageError
+from skillbus.fpenv import describe as describe_float
+from skillbus.fpenv import numeric_class
+from skillbus.learn.rollout import Solver, check_finite, rollout
+from skillbus.task.spec import Task, TaskError, parse_served_task
 
 __all__ = ["WorkerConfig", "Role", "WORKER", "CHECKER", "add_arguments", "config_from_args", "run", "serve",
            "add_checker_arguments", "checker_config_from_args", "run_checker"]
@@ -105,7 +106,7 @@ class WorkerConfig:
         job waiting in its queue while it rolls out the current one, which hides the
         round trip to the learner (docs/benchmarks.md, section 3).
     ready_file : Path or None
-        Written once every worker process serves (skillbus.ready), removed on exit.
+        Written once every worker process serves (skillbus.bus.ready), removed on exit.
     """
 
     transport: TransportConfig
@@ -163,9 +164,11 @@ def _error_target(data: bytes) -> tuple[str, int, int, int] | None:
 
 class _Worker:
     def __init__(self, cfg: WorkerConfig, worker_id: str, stop: threading.Event,
-                 on_ready: Callable[[str], None] | None = None, role: Role = WORKER) -> None:
+                 on_ready: Callable[[str], None] | None = None, role: Role = WORKER,
+                 solver: Solver = rollout) -> None:
         self.cfg = cfg
         self.role = role
+        self.solver = solver
         self.worker_id = worker_id
         self.stop = stop
         self.on_ready = on_ready
@@ -176,7 +179,7 @@ class _Worker:
         self.answered: OrderedDict[tuple, bytes] = OrderedDict()
         self.viz = None
         if cfg.rerun_connect:
-            from skillbus.viz import WorkerLogger
+            from skillbus.runs.viz import WorkerLogger
 
             self.viz = WorkerLogger(cfg.rerun_connect, worker_id)
 
@@ -197,7 +200,7 @@ class _Worker:
             if self.on_ready is not None:
                 self.on_ready(self.worker_id)
             fp = describe_float()
-            if not fp["pinned"]:  # only runs of its class use it (skillbus.dispatch, rule 10)
+            if not fp["pinned"]:  # only runs of its class use it (skillbus.bus.dispatch, rule 10)
                 log.warning("floating point not pinned (%s): this %s serves only runs of its numeric class",
                             fp["note"], self.role.name)
             self._credit(inbox)
@@ -221,7 +224,7 @@ class _Worker:
             log.info("worker %s stopped after %d roll-outs (%d errors)", self.worker_id, self.served, self.errors)
 
     def _credit(self, inbox: queue.Queue) -> None:
-        # Capacity and load; the learners count their own jobs in flight (skillbus.dispatch).
+        # Capacity and load; the learners count their own jobs in flight (skillbus.bus.dispatch).
         credit = Credit(self.worker_id, self.cfg.slots, inbox.qsize(), self.served, self.numeric_class)
         put(self.session, self.role.credit(self.worker_id), encode(credit))
 
@@ -256,7 +259,7 @@ class _Worker:
             log.debug("start %s/%d/%d/%d", job.run_id, job.batch, job.index, job.attempt)
             started = time.perf_counter()
             held = 0.0 if arrived is None else max(0.0, started - arrived)
-            r = rollout(task, job.weights, keep_execution=job.keep_execution)
+            r = self.solver(task, job.weights, keep_execution=job.keep_execution)
             elapsed = time.perf_counter() - started
             check_finite(r)
         except (MessageError, TaskError, ValueError, RuntimeError) as exc:
@@ -358,7 +361,7 @@ def run_checker(cfg: WorkerConfig, checker_id: str) -> int:
 
 
 def _child(cfg: WorkerConfig, parent_pid: int, slot: int = 0, reports=None) -> None:
-    from skillbus.cli import LOG_FORMAT
+    from skillbus.commands import LOG_FORMAT
 
     logging.basicConfig(level=cfg.log_level, format=LOG_FORMAT)
     stop = threading.Event()

@@ -9,29 +9,22 @@
 from __future__ import annotations
 
 import argparse
+import functools
 import logging
 import sys
 import traceback
+from importlib.metadata import entry_points
 
-from .errors import SkillbusError
+from skillbus.commands import ENTRY_POINTS, LOG_FORMAT, Command
+from skillbus.errors import SkillbusError
 
-__all__ = ["main", "build_parser", "LOG_FORMAT"]
-
-LOG_FORMAT = "%(asctime)s %(name)s[%(process)d] %(levelname)s %(message)s"
-
-
-def _cmd_learn(args: argparse.Namespace) -> int:
-    from skillbus_learner.run import config_from_args, run
-
-    out = run(config_from_args(args))
-    print(f"run written to {out}")
-    return 0
+__all__ = ["main", "build_parser", "commands", "LOG_FORMAT"]
 
 
 def _cmd_check(args: argparse.Namespace) -> int:
-    """Validate a task file and check its poses against the UR5 model (skillbus.taskcheck)."""
-    from .task import load_task
-    from .taskcheck import check_task
+    """Validate a task file and check its poses against the UR5 model (skillbus.learn.check)."""
+    from skillbus.learn.check import check_task
+    from skillbus.task.spec import load_task
 
     task = load_task(args.task, profile=args.profile)
     print(f"task '{task.name}' ({args.task}) is valid; digest {task.digest()[:16]}; profile {task.sim.profile}")
@@ -44,41 +37,17 @@ def _cmd_check(args: argparse.Namespace) -> int:
 
 
 def _cmd_router(args: argparse.Namespace) -> int:
-    from .router import run_router
-    from .transport import transport_from_args
+    from skillbus.bus.router import run_router
+    from skillbus.bus.transport import transport_from_args
 
     return run_router(transport_from_args(args), ready_file=args.ready_file)
-
-
-def _cmd_worker(args: argparse.Namespace) -> int:
-    from skillbus_worker.worker import config_from_args, run
-
-    return run(config_from_args(args))
-
-
-def _cmd_checker(args: argparse.Namespace) -> int:
-    from skillbus_worker.worker import checker_config_from_args, run_checker
-
-    return run_checker(*checker_config_from_args(args))
-
-
-def _cmd_recorder(args: argparse.Namespace) -> int:
-    from skillbus_recorder.recorder import config_from_args, run
-
-    return run(config_from_args(args))
-
-
-def _cmd_demos(args: argparse.Namespace) -> int:
-    from skillbus_recorder.client import run_command
-
-    return run_command(args)
 
 
 def _cmd_view(args: argparse.Namespace) -> int:
     """Open past runs in the Rerun viewer; several runs are overlaid in one view."""
     from pathlib import Path
 
-    from .viz import build_comparison, open_in_viewer
+    from skillbus.runs.viz import build_comparison, open_in_viewer
 
     runs = [Path(r) for r in args.runs]
     for r in runs:
@@ -97,31 +66,25 @@ def _cmd_view(args: argparse.Namespace) -> int:
 
 
 def _cmd_summary(args: argparse.Namespace) -> int:
-    from .summary import format_summary, read_summary
+    from skillbus.runs.summary import format_summary, read_summary
 
     print(format_summary([read_summary(r) for r in args.runs]))
     return 0
 
 
 def _cmd_export(args: argparse.Namespace) -> int:
-    from .export import run_command
+    from skillbus.runs.export import run_command
 
     return run_command(args)
 
 
 def _cmd_status(args: argparse.Namespace) -> int:
-    from .status import collect_status, format_status
-    from .transport import transport_from_args
+    from skillbus.bus.status import collect_status, format_status
+    from skillbus.bus.transport import transport_from_args
 
     statuses, workers, problems = collect_status(transport_from_args(args), timeout=args.timeout)
     print(format_status(statuses, workers, problems))
     return 1 if any(p.startswith("no answer") for p in problems) else 0
-
-
-def _learn_args(p: argparse.ArgumentParser) -> None:
-    from skillbus_learner.run import add_arguments
-
-    add_arguments(p)
 
 
 def _check_args(p: argparse.ArgumentParser) -> None:
@@ -132,35 +95,11 @@ def _check_args(p: argparse.ArgumentParser) -> None:
 
 
 def _router_args(p: argparse.ArgumentParser) -> None:
-    from .ready import add_ready_file_arg
-    from .transport import add_transport_args
+    from skillbus.bus.ready import add_ready_file_arg
+    from skillbus.bus.transport import add_transport_args
 
     add_ready_file_arg(p, "the router listens")
     add_transport_args(p, mode="router")
-
-
-def _worker_args(p: argparse.ArgumentParser) -> None:
-    from skillbus_worker.worker import add_arguments
-
-    add_arguments(p)
-
-
-def _checker_args(p: argparse.ArgumentParser) -> None:
-    from skillbus_worker.worker import add_checker_arguments
-
-    add_checker_arguments(p)
-
-
-def _recorder_args(p: argparse.ArgumentParser) -> None:
-    from skillbus_recorder.recorder import add_arguments
-
-    add_arguments(p)
-
-
-def _demos_args(p: argparse.ArgumentParser) -> None:
-    from skillbus_recorder.client import add_arguments
-
-    add_arguments(p)
 
 
 def _view_args(p: argparse.ArgumentParser) -> None:
@@ -174,7 +113,7 @@ def _summary_args(p: argparse.ArgumentParser) -> None:
 
 
 def _export_args(p: argparse.ArgumentParser) -> None:
-    # Defaults (None) and validation live in skillbus.export, imported only when this runs.
+    # Defaults (None) and validation live in skillbus.runs.export, imported only when this runs.
     p.add_argument("run", help="run folder")
     p.add_argument("--format", required=True, choices=("urscript", "ur-rtde", "csv", "ros2-yaml", "ros2"),
                    help="ros2: a rosbag2 (MCAP) holding one JointTrajectory; ros2-yaml: the same for ros2 topic pub")
@@ -193,35 +132,40 @@ def _export_args(p: argparse.ArgumentParser) -> None:
 
 
 def _status_args(p: argparse.ArgumentParser) -> None:
-    from .transport import add_transport_args
+    from skillbus.bus.transport import add_transport_args
 
     p.add_argument("--timeout", type=float, default=None,
                    help="seconds to wait for answers (default: 4 round trips to the router, at least 2 s)")
     add_transport_args(p)
 
 
-# name -> (help, its arguments, its function, extra defaults). The arguments of a command
-# are added only when that command runs (or for build_parser() without ``only``): each
-# service's module loads its dependencies, and `skillbus --help` should load none.
-_COMMANDS: dict = {
-    "learn": ("learn a task in this process and write a run folder", _learn_args, _cmd_learn, {}),
-    "check": ("validate a task file and check its poses on the UR5 model", _check_args, _cmd_check, {}),
-    "router": ("run a Zenoh router (default tcp/127.0.0.1:7447)", _router_args, _cmd_router, {}),
-    "worker": ("run rollout workers (default one per core)", _worker_args, _cmd_worker, {}),
-    "checker": ("run a trusted reference for runs on workers of this machine's numeric class "
-                "(learners name it with --checker ID)", _checker_args, _cmd_checker, {}),
-    "learner": ("learn with roll-outs on the bus (= learn --distributed)", _learn_args, _cmd_learn,
-                {"distributed": True}),
-    "recorder": ("run the demonstration recorder (SQLite store on the bus)", _recorder_args, _cmd_recorder, {}),
-    "demos": ("import (files, ROS bags), simulate, record, list, show, export, delete demonstrations",
-              _demos_args, _cmd_demos, {}),
-    "view": ("open past runs in the Rerun viewer (several: overlaid curves)", _view_args, _cmd_view, {}),
-    "summary": ("one line per finished run: errors, roll-outs, protective stops, time", _summary_args,
-                _cmd_summary, {}),
-    "export": ("write a finished run's learned skill for a real UR (URScript, ur_rtde, CSV, ROS 2), checked "
-               "against the joint limits", _export_args, _cmd_export, {}),
-    "status": ("print the live runs and workers on the bus", _status_args, _cmd_status, {}),
+# The library's own tools; the services' subcommands come from their entry points
+# (skillbus.commands). The arguments of a command are added only when that command runs
+# (or for build_parser() without ``only``): each service's module loads its dependencies,
+# and `skillbus --help` should load none.
+_TOOLS: dict[str, Command] = {
+    "check": Command("validate a task file and check its poses on the UR5 model", _check_args, _cmd_check, order=20),
+    "router": Command("run a Zenoh router (default tcp/127.0.0.1:7447)", _router_args, _cmd_router, order=30),
+    "view": Command("open past runs in the Rerun viewer (several: overlaid curves)", _view_args, _cmd_view, order=80),
+    "summary": Command("one line per finished run: errors, roll-outs, protective stops, time", _summary_args,
+                       _cmd_summary, order=90),
+    "export": Command("write a finished run's learned skill for a real UR (URScript, ur_rtde, CSV, ROS 2), checked "
+                      "against the joint limits", _export_args, _cmd_export, order=100),
+    "status": Command("print the live runs and workers on the bus", _status_args, _cmd_status, order=110),
 }
+
+
+@functools.cache
+def commands() -> dict[str, Command]:
+    """Every subcommand, in `skillbus --help` order: the tools above and the services'
+    (the entry points of skillbus.commands)."""
+    found = dict(_TOOLS)
+    for ep in entry_points(group=ENTRY_POINTS):
+        command = ep.load()
+        if not isinstance(command, Command):
+            raise TypeError(f"entry point {ep.name} = {ep.value} of {ENTRY_POINTS} is not a skillbus.commands.Command")
+        found.setdefault(ep.name, command)
+    return dict(sorted(found.items(), key=lambda kv: (kv[1].order, kv[0])))
 
 
 def build_parser(only: str | None = None) -> argparse.ArgumentParser:
@@ -232,11 +176,11 @@ def build_parser(only: str | None = None) -> argparse.ArgumentParser:
     parser.add_argument("--log-level", default="info", choices=("debug", "info", "warning", "error"),
                         help="logging level of the services (default info)")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
-    for name, (help_, arguments, func, defaults) in _COMMANDS.items():
-        p = sub.add_parser(name, help=help_)
+    for name, command in commands().items():
+        p = sub.add_parser(name, help=command.help)
         if only is None or only == name:
-            arguments(p)
-        p.set_defaults(func=func, **defaults)
+            command.arguments(p)
+        p.set_defaults(func=command.run, **command.defaults)
     return parser
 
 
@@ -251,7 +195,7 @@ def _command_of(argv: list[str]) -> str | None:
         if token.startswith("--log-level="):
             i += 1
             continue
-        return token if token in _COMMANDS else None
+        return token if token in commands() else None
     return None
 
 

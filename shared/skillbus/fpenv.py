@@ -9,7 +9,7 @@ Measured here: forcing OpenBLAS's Sandybridge or Prescott kernels instead of thi
 EPYC's own changed the imitation's weights and its first roll-out's costs; and the v0.1
 reference curves, written on a machine with AVX-512, were not reproduced on this one
 without it. A learner and its workers on different CPUs would not agree bit for bit,
-and a trust check (skillbus.dispatch) would quarantine an honest worker.
+and a trust check (skillbus.bus.dispatch) would quarantine an honest worker.
 
 So, before NumPy loads, skillbus pins (on x86-64 with AVX2 and FMA, i.e. x86-64-v3:
 Intel since 2013, AMD since 2015):
@@ -34,7 +34,7 @@ What decides a roll-out's last bits is its process's *numeric class*
 the SIMD targets its dispatch runs, OpenBLAS's core, PyBullet's version and skillbus's.
 Two processes of one class compute the same roll-out bit for bit; of two classes, not
 necessarily. Workers announce it in their credits, and a run uses only the workers of
-its checker's class (skillbus.dispatch, rule 10; docs/security.md).
+its checker's class (skillbus.bus.dispatch, rule 10; docs/security.md).
 """
 
 from __future__ import annotations

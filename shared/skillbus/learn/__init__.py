@@ -1,0 +1,64 @@
+"""Learning: PI2, Bayesian-PI2, ILC, conditioning, CMA-ES and PI^BB, one roll-out (the Solver a worker runs), the
+learning loop, the task check.
+
+Modules: ``algorithms``, ``bbo``, ``check``, ``exploration``, ``loop``, ``pi2``, ``rollout``. The names below
+are their faces, loaded on first use: importing the package loads none of its modules, so a
+command pays only for what it runs."""
+
+from __future__ import annotations
+
+import importlib
+from typing import Any
+
+#: name -> the module of this package that defines it
+_FACE = {
+    "ALGORITHMS": "algorithms",
+    "BayesPI2": "algorithms",
+    "CMAES": "bbo",
+    "Conditioning": "algorithms",
+    "EXPLORATIONS": "algorithms",
+    "Evaluator": "loop",
+    "ILC": "algorithms",
+    "InProcessEvaluator": "loop",
+    "LearnResult": "loop",
+    "Learner": "algorithms",
+    "LearnerParams": "algorithms",
+    "LegCheck": "check",
+    "PI2": "algorithms",
+    "PIBB": "bbo",
+    "PoseCheck": "check",
+    "RolloutResult": "rollout",
+    "TaskCheck": "check",
+    "check_finite": "rollout",
+    "check_task": "check",
+    "commanded_trajectory": "rollout",
+    "control_costs": "pi2",
+    "cost_to_go": "pi2",
+    "exploration_factor": "algorithms",
+    "fingerprint": "rollout",
+    "heuristic_window": "algorithms",
+    "imitate": "loop",
+    "keep_flags": "loop",
+    "learn": "loop",
+    "make_learner": "algorithms",
+    "pi2_update": "pi2",
+    "projected_updates": "pi2",
+    "relative_change": "algorithms",
+    "rollout": "rollout",
+    "rollout_probabilities": "pi2",
+    "simulator": "rollout",
+    "task_demos": "loop",
+    "time_average": "pi2",
+}
+
+__all__ = sorted(_FACE)
+
+
+def __getattr__(name: str) -> Any:
+    if name in _FACE:
+        return getattr(importlib.import_module(f"{__name__}.{_FACE[name]}"), name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(_FACE))

@@ -1,0 +1,579 @@
+"""The simulated UR5: PyBullet in DIRECT mode, the only module that imports pybullet.
+
+The model is ur_description's ``ur5_robot.urdf`` with its meshes, as shipped by the
+``example-robot-data`` package, on a fixed base at the world origin.
+
+A :class:`UR5Sim` executes a joint trajectory through PyBullet's joint position
+controllers (position and velocity targets, torques capped at the URDF's effort limits)
+at a fixed control rate, with several physics steps per control step, and records what
+was executed. Before every execution the world is restored to the state saved right
+after loading, so an execution depends on its inputs only: the same input gives the same
+output bit for bit, whatever ran before, in this or another process.
+
+PyBullet's DIRECT connection does not survive ``fork``: create simulators in the process
+that uses them (spawned processes or separate commands).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+
+def _quiet_import_pybullet():
+    """Import pybullet without the "pybullet build time" line its C extension writes to
+    stderr at import (to every terminal of every skillbus command, before v0.2): file
+    descriptor 2 points at /dev/null for the import only. Errors are exceptions, not
+    lost."""
+    import os
+    import sys
+
+    try:
+        sys.stderr.flush()
+        saved = os.dup(2)
+    except (OSError, ValueError, AttributeError):  # no usable stderr: nothing to protect
+        import pybullet as module
+
+        return module
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    try:
+        os.dup2(devnull, 2)
+        import pybullet as module
+    finally:
+        os.dup2(saved, 2)
+        os.close(saved)
+        os.close(devnull)
+    return module
+
+
+pybullet = _quiet_import_pybullet()
+
+__all__ = [
+    "JOINT_NAMES",
+    "FLANGE_LINK",
+    "SimConfig",
+    "Execution",
+    "ProtectiveStop",
+    "UR5Sim",
+    "urdf_path",
+    "joint_limits",
+]
+
+from skillbus.robot.model import (
+    FLANGE_LINK,
+    JOINT_NAMES,
+    N_JOINTS,
+    ModelError,
+    joint_limits,
+    payload_urdf,
+    resolved_urdf,
+    urdf_path,
+)
+from skillbus.robot.profiles import ProtectiveStop, SimConfig
+
+_resolved_urdf = resolved_urdf  # the name the simulator uses
+
+
+@dataclass(frozen=True)
+class Execution:
+    """What the simulated UR5 executed, sampled at the control rate.
+
+    Attributes
+    ----------
+    t : array, shape (n_steps,)
+        Seconds from the start.
+    q, qd, qdd : arrays, shape (n_steps, 6)
+        Executed joint positions (rad), velocities (rad/s) and accelerations (rad/s^2,
+        from the executed velocities by second-order finite differences).
+    torque : array, shape (n_steps, 6)
+        Motor torques applied in the last physics step of each control step (Nm).
+    q_target : array, shape (n_steps, 6), or None
+        UR profiles: the controller's target after servoj's delay and filters (what an
+        RTDE log calls ``target_q``); None on the ideal profile.
+    stop : ProtectiveStop or None
+        UR profiles: the protective stop that ended the motion early; after it the arm
+        stands still where it stopped.
+    """
+
+    t: np.ndarray
+    q: np.ndarray
+    qd: np.ndarray
+    qdd: np.ndarray
+    torque: np.ndarray
+    q_target: np.ndarray | None = None
+    stop: ProtectiveStop | None = None
+
+
+def _time_derivative(x: np.ndarray, dt: float) -> np.ndarray:
+    """d/dt of samples ``x`` (n_steps, ...) ``dt`` s apart: np.gradient along axis 0
+    (second-order central differences, first-order at the ends)."""
+    return np.gradient(x, dt, axis=0)
+
+
+class UR5Sim:
+    """A PyBullet UR5 in its own DIRECT physics client.
+
+    Parameters
+    ----------
+    config : SimConfig
+    """
+
+    def __init__(self, config: SimConfig | None = None) -> None:
+        self.config = config or SimConfig()
+        self._client = pybullet.connect(pybullet.DIRECT)
+        c = self._client
+        pybullet.setGravity(0.0, 0.0, -self.config.gravity, physicsClientId=c)
+        pybullet.setTimeStep(self.config.physics_dt, physicsClientId=c)
+        self.robot = pybullet.loadURDF(
+            payload_urdf(self.config.payload_mass, self.config.payload_com) if self.config.is_ur else _resolved_urdf(),
+            useFixedBase=True,
+            flags=pybullet.URDF_USE_INERTIA_FROM_FILE,
+            physicsClientId=c,
+        )
+        names = {}
+        links = {}
+        for j in range(pybullet.getNumJoints(self.robot, physicsClientId=c)):
+            info = pybullet.getJointInfo(self.robot, j, physicsClientId=c)
+            names[info[1].decode()] = (j, info[2])
+            links[info[12].decode()] = j
+        self.joint_indices = []
+        for name in JOINT_NAMES:
+            index, kind = names[name]
+            if kind != pybullet.JOINT_REVOLUTE:
+                raise ModelError(f"UR5 joint '{name}' is not revolute")
+            self.joint_indices.append(index)
+        self.link_indices = links
+        self.flange_index = links[FLANGE_LINK]
+        self.effort = joint_limits()["effort"]
+        # Turn off the default velocity motors so only our controller acts.
+        pybullet.setJointMotorControlArray(
+            self.robot,
+            self.joint_indices,
+            pybullet.VELOCITY_CONTROL,
+            forces=[0.0] * N_JOINTS,
+            physicsClientId=c,
+        )
+        self._saved = pybullet.saveState(physicsClientId=c)
+        self._model: _ControllerModel | None = None
+        if self.config.is_ur:
+            self._model = _ControllerModel(self.config)
+
+    # ----------------------------------------------------------------- lifecycle
+    def close(self) -> None:
+        if self._model is not None:
+            self._model.close()
+            self._model = None
+        if self._client is not None:
+            pybullet.disconnect(physicsClientId=self._client)
+            self._client = None
+
+    def __enter__(self) -> "UR5Sim":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def _reset(self, q: np.ndarray, qd: np.ndarray | None = None) -> None:
+        c = self._client
+        pybullet.restoreState(self._saved, physicsClientId=c)
+        qd = np.zeros(N_JOINTS) if qd is None else qd
+        for k, j in enumerate(self.joint_indices):
+            pybullet.resetJointState(self.robot, j, float(q[k]), float(qd[k]), physicsClientId=c)
+
+    # ------------------------------------------------------------------ execution
+    def execute(self, q_cmd: np.ndarray, qd_cmd: np.ndarray, start: np.ndarray) -> Execution:
+        """Track a commanded trajectory from rest at ``start``.
+
+        Parameters
+        ----------
+        q_cmd, qd_cmd : arrays, shape (n_steps, 6)
+            Position and velocity targets, one row per control step; row i is the
+            target during control step i, and the state is recorded at its end.
+            Step 0 is the initial state at ``start`` (recorded before any motion).
+        start : array, shape (6,)
+            Joint positions the robot rests at before the motion (rad).
+
+        Returns
+        -------
+        Execution
+        """
+        q_cmd = np.asarray(q_cmd, dtype=float)
+        qd_cmd = np.asarray(qd_cmd, dtype=float)
+        n_steps = q_cmd.shape[0]
+        if q_cmd.shape != (n_steps, N_JOINTS) or qd_cmd.shape != (n_steps, N_JOINTS):
+            raise ValueError(f"commands have shapes {q_cmd.shape}, {qd_cmd.shape}, expected (n, {N_JOINTS})")
+        if self.config.is_ur:
+            return self._execute_ur(q_cmd, np.asarray(start, dtype=float))
+        c = self._client
+        robot = self.robot
+        joints = self.joint_indices
+        forces = self.effort.tolist()
+        kp = [self.config.position_gain] * N_JOINTS
+        kd = [self.config.velocity_gain] * N_JOINTS
+        substeps = range(self.config.physics_substeps)
+        control = pybullet.setJointMotorControlArray
+        step = pybullet.stepSimulation
+        states = pybullet.getJointStates
+        POSITION = pybullet.POSITION_CONTROL
+        # Plain lists: PyBullet converts them faster than numpy rows (hot loop).
+        targets = q_cmd.tolist()
+        velocities = qd_cmd.tolist() if self.config.velocity_feedforward else None
+
+        self._reset(np.asarray(start, dtype=float))
+        rows = []
+        for i in range(1, n_steps):
+            if velocities is None:  # PyBullet's velocity target then defaults to 0
+                control(robot, joints, POSITION, targetPositions=targets[i], forces=forces,
+                        positionGains=kp, velocityGains=kd, physicsClientId=c)
+            else:
+                control(robot, joints, POSITION, targetPositions=targets[i], targetVelocities=velocities[i],
+                        forces=forces, positionGains=kp, velocityGains=kd, physicsClientId=c)
+            for _ in substeps:
+                step(physicsClientId=c)
+            rows.append(states(robot, joints, physicsClientId=c))
+        # Each joint state is (position, velocity, reaction forces, applied torque).
+        n = len(rows) * N_JOINTS
+        q = np.empty((n_steps, N_JOINTS))
+        qd = np.zeros((n_steps, N_JOINTS))
+        torque = np.zeros((n_steps, N_JOINTS))
+        q[0] = start
+        q[1:] = np.fromiter((s[0] for row in rows for s in row), float, n).reshape(-1, N_JOINTS)
+        qd[1:] = np.fromiter((s[1] for row in rows for s in row), float, n).reshape(-1, N_JOINTS)
+        torque[1:] = np.fromiter((s[3] for row in rows for s in row), float, n).reshape(-1, N_JOINTS)
+        qdd = _time_derivative(qd, self.config.control_dt)
+        t = np.arange(n_steps) * self.config.control_dt
+        return Execution(t=t, q=q, qd=qd, qdd=qdd, torque=torque)
+
+    def _execute_ur(self, q_cmd: np.ndarray, start: np.ndarray) -> Execution:
+        """A UR profile's execution: servoj's stream, the controller's joint loop, the limits.
+
+        1. The controller's target: the command delayed by ``command_delay_cycles`` and
+           filtered by servoj's look-ahead and gain (:func:`servo_target`).
+        2. The first step whose target exceeds the joint speed or acceleration limit is
+           a protective stop: the arm executes up to it.
+        3. Every physics step the joint loop sets the torques: the controller's model
+           feedforward (inverse dynamics of the arm with the declared payload and the
+           compensated share of the friction, along the target, per control step) plus a
+           critically damped PD on the target (interpolated within the control step,
+           each physics step aiming where it starts), its gains scaled by the smallest
+           inertia along the target; the arm carries the real payload and its joints'
+           whole friction.
+        4. The executed motion is checked against the floor and for self-collision every
+           ``collision_check_period``; the first colliding step is a protective stop.
+        After a stop the arm stands still where it stopped.
+        """
+        cfg = self.config
+        model = self._model
+        assert model is not None
+        n_steps = q_cmd.shape[0]
+        dt = cfg.control_dt
+        q_t = servo_target(q_cmd, start, cfg)
+        qd_t = np.zeros_like(q_t)
+        qd_t[1:] = np.diff(q_t, axis=0) / dt
+        qdd_t = np.zeros_like(q_t)
+        qdd_t[1:] = np.diff(qd_t, axis=0) / dt
+        stop = _limit_stop(qd_t, qdd_t, cfg)
+        last = n_steps - 1 if stop is None else stop.step
+
+        c = self._client
+        robot, joints = self.robot, self.joint_indices
+        control, step, states = pybullet.setJointMotorControlArray, pybullet.stepSimulation, pybullet.getJointStates
+        TORQUE = pybullet.TORQUE_CONTROL
+        n_sub = cfg.physics_substeps
+        kp, kd = model.gains(q_t[: last + 1])
+        # Per joint: (kp, kd, viscous, coulomb, effort), zipped with the state in the hot loop.
+        joint_params = list(zip(kp, kd, cfg.viscous_friction, cfg.coulomb_friction, self.effort.tolist()))
+        # The joint loop runs every physics step on the target interpolated linearly
+        # within the control step (the controller's own interpolation of servoj).
+        frac = (np.arange(n_sub) / n_sub)[None, :, None]  # each physics step aims where it starts
+        sub_targets = (q_t[:last] [:, None, :] + frac * (q_t[1 : last + 1] - q_t[:last])[:, None, :]).tolist()
+        velocities = qd_t[1 : last + 1].tolist()
+        feedforward = model.inverse_dynamics(q_t[1 : last + 1], qd_t[1 : last + 1], qdd_t[1 : last + 1])
+        if cfg.friction_compensation > 0:  # the controller's friction model, along the target velocity
+            v = qd_t[1 : last + 1]
+            compensated = cfg.friction_compensation * (np.asarray(cfg.viscous_friction) * v + np.asarray(
+                cfg.coulomb_friction) * np.tanh(v * _COULOMB_SHARPNESS))
+            feedforward = (np.asarray(feedforward).reshape(-1, N_JOINTS) + compensated).tolist()
+        tanh = math.tanh
+
+        self._reset(start)
+        row = states(robot, joints, physicsClientId=c)
+        rows = []
+        for i in range(last):
+            velocity, ff = velocities[i], feedforward[i]
+            for target in sub_targets[i]:
+                tau = [
+                    min(max(f + a * (x - s[0]) + b * (v - s[1]) - fv * s[1] - fc * tanh(s[1] * _COULOMB_SHARPNESS),
+                            -e), e)
+                    for f, x, v, s, (a, b, fv, fc, e) in zip(ff, target, velocity, row, joint_params)
+                ]
+                control(robot, joints, TORQUE, forces=tau, physicsClientId=c)  # applies for one physics step
+                step(physicsClientId=c)
+                row = states(robot, joints, physicsClientId=c)
+            rows.append((row, tau))
+        ex_q = np.empty((n_steps, N_JOINTS))
+        ex_qd = np.zeros((n_steps, N_JOINTS))
+        torque = np.zeros((n_steps, N_JOINTS))
+        ex_q[0] = start
+        if rows:
+            ex_q[1 : last + 1] = [[s[0] for s in r] for r, _ in rows]
+            ex_qd[1 : last + 1] = [[s[1] for s in r] for r, _ in rows]
+            torque[1 : last + 1] = [tau for _, tau in rows]
+        collision = model.first_collision(ex_q[: last + 1], cfg)
+        if collision is not None:
+            stop = collision
+            last = stop.step
+        if last < n_steps - 1:  # protective stop: the arm stands still from there on
+            ex_q[last + 1 :] = ex_q[last]
+            ex_qd[last:] = 0.0
+            torque[last + 1 :] = 0.0
+        qdd = _time_derivative(ex_qd, dt)
+        t = np.arange(n_steps) * dt
+        return Execution(t=t, q=ex_q, qd=ex_qd, qdd=qdd, torque=torque, q_target=q_t, stop=stop)
+
+    # --------------------------------------------------------------- kinematics
+    def flange_pose(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Forward kinematics of the tool flange (``tool0``).
+
+        Parameters
+        ----------
+        q : array, shape (6,) or (n, 6)
+
+        Returns
+        -------
+        position : array, shape (3,) or (n, 3), metres in the base frame
+        quaternion : array, shape (4,) or (n, 4), (x, y, z, w)
+        """
+        q = np.asarray(q, dtype=float)
+        single = q.ndim == 1
+        rows = q.reshape(-1, N_JOINTS)
+        pos = np.empty((rows.shape[0], 3))
+        quat = np.empty((rows.shape[0], 4))
+        for i, row in enumerate(rows):
+            self._reset(row)
+            state = pybullet.getLinkState(
+                self.robot, self.flange_index, computeForwardKinematics=True, physicsClientId=self._client
+            )
+            pos[i] = state[4]
+            quat[i] = state[5]
+        return (pos[0], quat[0]) if single else (pos, quat)
+
+    def check_configuration(self, q: np.ndarray, margin: float = 0.0) -> dict:
+        """Geometric check of one configuration: joint limits, self-collision, floor.
+
+        Parameters
+        ----------
+        q : array, shape (6,)
+        margin : float
+            Distance (m) below which two bodies count as colliding.
+
+        Returns
+        -------
+        dict with
+            'within_limits' : bool,
+            'self_collisions' : list of (link, link) pairs of non-adjacent links in contact,
+            'floor_penetration' : float, metres the robot's collision geometry reaches below
+                the base plane z = 0 (links other than the base; 0 if none),
+            'lowest_link' : str, the link reaching lowest.
+        """
+        q = np.asarray(q, dtype=float)
+        limits = joint_limits()
+        within = bool(np.all(q >= limits["lower"]) and np.all(q <= limits["upper"]))
+        self._reset(q)
+        c = self._client
+        pybullet.performCollisionDetection(physicsClientId=c)
+        names = {v: k for k, v in self.link_indices.items()}
+        moving = [self.link_indices[n] for n in (
+            "shoulder_link", "upper_arm_link", "forearm_link", "wrist_1_link", "wrist_2_link", "wrist_3_link"
+        )]
+        chain = [-1] + moving  # base link then the moving links in kinematic order
+        pairs = []
+        for a_pos, a in enumerate(chain):
+            for b in chain[a_pos + 2 :]:  # skip adjacent links: they touch at their joint
+                if pybullet.getClosestPoints(
+                    self.robot, self.robot, margin, linkIndexA=a, linkIndexB=b, physicsClientId=c
+                ):
+                    pairs.append((names.get(a, "base_link"), names[b]))
+        lowest, lowest_link = 0.0, ""
+        for link in moving[1:]:
+            aabb_min, _ = pybullet.getAABB(self.robot, link, physicsClientId=c)
+            if aabb_min[2] < lowest:
+                lowest, lowest_link = aabb_min[2], names[link]
+        return {
+            "within_limits": within,
+            "self_collisions": pairs,
+            "floor_penetration": float(max(0.0, -lowest)),
+            "lowest_link": lowest_link,
+        }
+
+
+# ---------------------------------------------------------------------- UR profiles
+#: Coulomb friction is c * tanh(qd * sharpness): the full force beyond ~0.2 rad/s. Sharper,
+#: the explicit joint loop chatters on the light wrist joints.
+_COULOMB_SHARPNESS = 5.0
+
+def servo_target(q_cmd: np.ndarray, start: np.ndarray, config: SimConfig) -> np.ndarray:
+    """The UR controller's target for a streamed command, as servoj makes it.
+
+    The command of step i reaches the controller ``command_delay_cycles`` later and
+    passes two first-order filters: servoj's look-ahead (time constant
+    ``servo_lookahead_time * servo_lag_per_lookahead``) and its proportional gain
+    (1 / ``servo_gain``). On a ramp the target lags the command by
+    ``config.servo_lag``. Before the stream starts the target is the arm's position.
+
+    Parameters
+    ----------
+    q_cmd : array, shape (n_steps, 6)
+        Commanded positions; row 0 is the state before the motion.
+    start : array, shape (6,)
+    config : SimConfig
+
+    Returns
+    -------
+    q_target : array, shape (n_steps, 6); row 0 is ``start``.
+    """
+    n_steps = q_cmd.shape[0]
+    delay = config.command_delay_cycles
+    held = q_cmd[np.clip(np.arange(1, n_steps) - delay, 0, None)]
+    held[: max(0, delay - 1)] = start  # nothing has arrived yet: the target stays where the arm is
+    # Imported here: scipy.signal takes 1.5 s to import, and only the UR profiles filter.
+    from scipy.signal import lfilter
+
+    out = np.empty_like(q_cmd)
+    out[0] = start
+    x = held
+    for tau in config.servo_time_constants:
+        # Backward Euler, y[k] = y[k-1] + dt / tau (x[k] - y[k]): its lag behind a sampled ramp
+        # (and the mean delay of its step response) is tau exactly, so the target lags by
+        # config.servo_lag. exp(-dt / tau) lags by ~tau - dt / 2: 30.7 ms instead of 35 ms at 125 Hz.
+        alpha = tau / (tau + config.control_dt)
+        x, _ = lfilter([1.0 - alpha], [1.0, -alpha], x, axis=0, zi=(alpha * start)[None, :])
+    out[1:] = x
+    return out
+
+
+def _limit_stop(qd_t: np.ndarray, qdd_t: np.ndarray, config: SimConfig) -> ProtectiveStop | None:
+    """The first step whose target breaks the joint speed or acceleration limit."""
+    found = []
+    for values, limit, reason in ((qd_t, config.max_joint_speed, "joint speed limit"),
+                                  (qdd_t, config.max_joint_acceleration, "joint acceleration limit")):
+        over = np.abs(values) > limit
+        if over.any():
+            step = int(np.argmax(over.any(axis=1)))
+            joint = int(np.argmax(np.abs(values[step]) - limit))
+            found.append(ProtectiveStop(reason=reason, step=step, time=step * config.control_dt,
+                                        joint=JOINT_NAMES[joint], value=float(values[step, joint]),
+                                        limit=float(limit)))
+    return min(found, key=lambda s: s.step) if found else None
+
+
+class _ControllerModel:
+    """What the UR controller knows: the arm with the declared payload, and its geometry.
+
+    A second PyBullet client holds the model arm (inverse dynamics for the feedforward,
+    inertia for the gains) and a floor plane; geometric checks reset this arm, never
+    the simulated one.
+    """
+
+    _LINKS = ("shoulder_link", "upper_arm_link", "forearm_link", "wrist_1_link", "wrist_2_link", "wrist_3_link")
+
+    def __init__(self, config: SimConfig) -> None:
+        self.config = config
+        self._client = c = pybullet.connect(pybullet.DIRECT)
+        self.robot = pybullet.loadURDF(
+            payload_urdf(config.payload_declared_mass, config.payload_com), useFixedBase=True,
+            flags=pybullet.URDF_USE_INERTIA_FROM_FILE, physicsClientId=c)
+        pybullet.setGravity(0.0, 0.0, -config.gravity, physicsClientId=c)
+        names, links = {}, {}
+        for j in range(pybullet.getNumJoints(self.robot, physicsClientId=c)):
+            info = pybullet.getJointInfo(self.robot, j, physicsClientId=c)
+            names[info[1].decode()] = j
+            links[info[12].decode()] = j
+        self.joints = [names[n] for n in JOINT_NAMES]
+        self.link_names = {v: k for k, v in links.items()}
+        self.link_names[-1] = "base_link"
+        moving = [links[n] for n in self._LINKS]
+        chain = [-1, *moving]
+        # Non-adjacent pairs of the kinematic chain (adjacent links touch at their joint).
+        self.pairs = [(a, b) for i, a in enumerate(chain) for b in chain[i + 2 :]]
+        self.moving = moving[1:]  # the shoulder link cannot reach the floor
+        self.floor = None
+        if math.isfinite(config.floor_height):
+            shape = pybullet.createCollisionShape(pybullet.GEOM_PLANE, physicsClientId=c)
+            self.floor = pybullet.createMultiBody(0.0, shape, basePosition=[0, 0, config.floor_height],
+                                                  physicsClientId=c)
+
+    def close(self) -> None:
+        if self._client is not None:
+            pybullet.disconnect(physicsClientId=self._client)
+            self._client = None
+
+    def _set(self, q: np.ndarray) -> None:
+        for k, j in enumerate(self.joints):
+            pybullet.resetJointState(self.robot, j, float(q[k]), 0.0, physicsClientId=self._client)
+
+    def gains(self, path: np.ndarray, samples: int = 16) -> tuple[list[float], list[float]]:
+        """PD gains of a critically damped loop at ``servo_bandwidth`` for a motion along ``path``.
+
+        Scaled per joint by the smallest inertia the joint feels along the path (sampled
+        at ``samples`` poses), 1 / (M^-1)_jj, the inertia with the other joints free
+        (<= M_jj): the explicit loop is then stable wherever the arm goes. Scaling by
+        M_jj, or by the inertia at the start only, made it chatter at 250 Hz once the
+        arm came to rest where it feels less inertia.
+
+        Parameters
+        ----------
+        path : array, shape (n, 6)
+        """
+        path = np.asarray(path, dtype=float).reshape(-1, N_JOINTS)
+        picks = np.unique(np.linspace(0, path.shape[0] - 1, min(samples, path.shape[0])).round().astype(int))
+        inertia = np.full(N_JOINTS, np.inf)
+        for q in path[picks]:
+            mass = np.array(pybullet.calculateMassMatrix(self.robot, q.tolist(), physicsClientId=self._client))
+            inertia = np.minimum(inertia, 1.0 / np.diag(np.linalg.inv(mass)))
+        omega = 2.0 * math.pi * self.config.servo_bandwidth
+        return (inertia * omega**2).tolist(), (inertia * 2.0 * omega).tolist()
+
+    def inverse_dynamics(self, q: np.ndarray, qd: np.ndarray, qdd: np.ndarray) -> list:
+        """Torques (Nm) of the model arm along (q, qd, qdd), one row of 6 per step."""
+        c, robot, calc = self._client, self.robot, pybullet.calculateInverseDynamics
+        return [calc(robot, a, b, d, physicsClientId=c) for a, b, d in zip(q.tolist(), qd.tolist(), qdd.tolist())]
+
+    def _contact(self, q: np.ndarray) -> tuple[str, str] | None:
+        """(reason, detail) of the arm at q touching the floor or itself, else None."""
+        c = self._client
+        self._set(q)
+        if self.floor is not None:
+            for link in self.moving:
+                if pybullet.getClosestPoints(self.robot, self.floor, 0.0, linkIndexA=link, physicsClientId=c):
+                    return "floor contact", self.link_names[link]
+        if self.config.self_collision:
+            for a, b in self.pairs:
+                if pybullet.getClosestPoints(self.robot, self.robot, 0.0, linkIndexA=a, linkIndexB=b,
+                                             physicsClientId=c):
+                    return "self-collision", f"{self.link_names[a]} / {self.link_names[b]}"
+        return None
+
+    def first_collision(self, q: np.ndarray, config: SimConfig) -> ProtectiveStop | None:
+        """The first step of q (shape (n, 6)) in contact, checked every collision_check_period."""
+        if self.floor is None and not config.self_collision:
+            return None
+        stride = max(1, int(round(config.collision_check_period * config.control_rate)))
+        n = q.shape[0]
+        checks = list(range(0, n, stride))
+        if checks[-1] != n - 1:
+            checks.append(n - 1)
+        previous = -1
+        for k in checks:
+            if self._contact(q[k]) is not None:
+                for step in range(previous + 1, k + 1):  # the first contact since the last clear check
+                    hit = self._contact(q[step])
+                    if hit is not None:
+                        reason, detail = hit
+                        return ProtectiveStop(reason=reason, step=step, time=step * config.control_dt,
+                                              joint="", value=0.0, limit=config.floor_height
+                                              if reason == "floor contact" else 0.0, detail=detail)
+            previous = k
+        return None

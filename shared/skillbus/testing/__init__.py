@@ -1,0 +1,37 @@
+"""What tests and benchmarks start services with: the process harness and the emulated WAN.
+
+Modules: ``harness``, ``wanlab``. The names below
+are their faces, loaded on first use: importing the package loads none of its modules, so a
+command pays only for what it runs."""
+
+from __future__ import annotations
+
+import importlib
+from typing import Any
+
+#: name -> the module of this package that defines it
+_FACE = {
+    "Host": "wanlab",
+    "OTHER_CLASS": "harness",
+    "ServiceError": "harness",
+    "Services": "harness",
+    "Wan": "wanlab",
+    "free_port": "harness",
+    "stop_processes": "harness",
+    "unavailable": "wanlab",
+    "wait_for_queryable": "harness",
+    "wait_for_subscriber": "harness",
+    "wait_ready_file": "harness",
+}
+
+__all__ = sorted(_FACE)
+
+
+def __getattr__(name: str) -> Any:
+    if name in _FACE:
+        return getattr(importlib.import_module(f"{__name__}.{_FACE[name]}"), name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(_FACE))
