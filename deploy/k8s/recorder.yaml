@@ -44,7 +44,7 @@ spec:
           imagePullPolicy: IfNotPresent
           args: ["recorder", "--db", "data/demos.sqlite", "--config", "deploy/secrets/client-recorder.json5",
                  "--connect", "tls/skillbus-router:7447", "--connect-timeout", "120", "--ready-file", "/tmp/ready"]
-          # Ready once it serves (skillbus.ready): the file is written then, and removed when it stops.
+          # Ready once it serves (skillbus.bus.ready): the file is written then, and removed when it stops.
           readinessProbe:
             exec: { command: ["test", "-f", "/tmp/ready"] }
             periodSeconds: 2
