@@ -16,7 +16,7 @@ import pytest
 
 from skillbus.learn.rollout import fingerprint, rollout
 from skillbus.task.spec import load_task
-from skillbus_learner.checker import ReferenceChecker
+from skillbus_learner.checker import CheckerAnswer, CheckerFailure, CheckerHello, ReferenceChecker
 
 from .conftest import ROOT
 
@@ -32,7 +32,7 @@ def _next(inbox: queue.Queue, timeout: float = 60.0):
     """The next answer on the inbox, past the checker's hello (its numeric class)."""
     while True:
         event = inbox.get(timeout=timeout)
-        if event[0] != "hello":
+        if not isinstance(event, CheckerHello):
             return event
 
 
@@ -50,8 +50,9 @@ def test_references_are_the_learners_own_rollouts_bit_for_bit(task):
         for index, w, keep in cases:
             checker.check(7, index, w, keep)
         for index, w, keep in cases:
-            tag, key, r = _next(inbox)
-            assert (tag, key) == ("reference", (7, index))
+            answer = _next(inbox)
+            assert isinstance(answer, CheckerAnswer) and (answer.batch, answer.index) == (7, index)
+            r = answer.result
             mine = rollout(task, w, keep_execution=keep)
             assert fingerprint(r) == fingerprint(mine)
             assert np.array_equal(r.cost.per_step, mine.cost.per_step)
@@ -71,12 +72,12 @@ def test_a_dead_checker_fails_every_check_instead_of_leaving_it_unanswered(task)
         os.kill(checker.pid, signal.SIGKILL)
         checker._process.wait(timeout=10.0)
         checker.check(3, 0, _weights(task, 0.01, 3), False)  # sent to a dead child
-        tag, key, message = _next(inbox, 10.0)
-        assert (tag, key) == ("check_failed", (3, 0))
-        assert "checker process ended" in message and "-9" in message
+        failed = _next(inbox, 10.0)
+        assert isinstance(failed, CheckerFailure) and (failed.batch, failed.index) == (3, 0)
+        assert "checker process ended" in failed.message and "-9" in failed.message
         checker.check(3, 1, _weights(task, 0.01, 4), False)  # asked after it died
-        tag, key, message = _next(inbox, 10.0)
-        assert (tag, key) == ("check_failed", (3, 1)) and "checker process ended" in message
+        failed = _next(inbox, 10.0)
+        assert (failed.batch, failed.index) == (3, 1) and "checker process ended" in failed.message
     finally:
         checker.close()
 
@@ -136,7 +137,8 @@ def test_a_checker_that_cannot_start_says_so_at_once(task, source, says):
         assert not checker.wait_ready(60.0)
         assert time.monotonic() - began < 30.0
         checker.check(1, 0, _weights(task, 0.01, 5), False)
-        tag, key, message = _next(inbox, 10.0)
-        assert (tag, key) == ("check_failed", (1, 0)) and says in message, message
+        failed = _next(inbox, 10.0)
+        assert isinstance(failed, CheckerFailure) and (failed.batch, failed.index) == (1, 0)
+        assert says in failed.message, failed.message
     finally:
         checker.close()

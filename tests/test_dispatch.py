@@ -13,7 +13,27 @@ import math
 
 import pytest
 
-from skillbus.bus.dispatch import DispatchConfig, Dispatcher, Fail, Quarantine, Send, Verify
+from skillbus.bus.dispatch import (
+    CreditIn,
+    DispatchConfig,
+    Dispatcher,
+    Fail,
+    Garbage,
+    Incompatible,
+    Quarantine,
+    Redispatched,
+    ReferenceFailed,
+    ReferenceIn,
+    Rejected,
+    ResultIn,
+    RunShape,
+    Send,
+    Spoofed,
+    Tick,
+    Verify,
+    WorkerDown,
+    WorkerUp,
+)
 
 
 def value(index: int) -> float:
@@ -545,3 +565,64 @@ def test_an_impersonated_untrusted_worker_never_stalls_the_batch():
             actions += d.on_reference(i, fp(value(i)), value(i), 0.1)
     assert d.done and d.results() == [value(i) for i in range(3)]
     assert not d.quarantined and d.workers["x"].spoofed and d.workers["x"].trusted
+
+
+# ---------------------------------------------------------------- the typed face: handle()
+def _result(d: Dispatcher, send: Send, **kw) -> ResultIn:
+    fields = dict(run_id="run-1", worker=send.worker, batch=d.batch, index=send.index, attempt=send.attempt, ok=True,
+                  per_step_shape=(5,), via_point_error_shape=(1, 6), has_execution=False,
+                  fingerprint=fp(value(send.index)), result=value(send.index))
+    return ResultIn(**{**fields, **kw})
+
+
+def test_the_rules_of_acceptance_are_the_cores_under_its_clock():
+    d = Dispatcher(DispatchConfig(verify_first=0, verify_rate=0.0), RunShape("run-1", n_steps=5, n_via_points=1))
+    d.handle(WorkerUp("a"), 0.0)
+    actions = d.handle(CreditIn("a", "b", 2), 0.0)  # a credit on a's key naming b
+    assert [type(a) for a in actions] == [Rejected] and "naming worker b" in actions[0].reason
+    d.handle(CreditIn("a", "a", 2), 0.0)
+    sends_ = sends(d.start_batch(1, 2, 0.0, keep=[False, True]))
+    first, second = sorted(sends_, key=lambda s: s.index)
+    for bad, why in [(_result(d, first, run_id="run-2"), "for run run-2"),
+                     (_result(d, first, per_step_shape=(4,)), "per_step (4,)"),
+                     (_result(d, first, via_point_error_shape=(2, 6)), "via_point_error (2, 6)"),
+                     (_result(d, second), "without the execution asked for")]:
+        out = d.handle(bad, 0.1)
+        assert [type(a) for a in out] == [Rejected] and why in out[0].reason, (why, out)
+    assert d.handle(Garbage("result", "skillbus/result/run-1", "not msgpack"), 0.1)[0].what == "result"
+    assert d.counts["rejected"] == 6 and not any(d._done)
+    d.handle(_result(d, first), 0.2)
+    d.handle(_result(d, second, has_execution=True), 0.2)
+    assert d.done and d.results() == [value(0), value(1)]
+
+
+def test_handle_says_why_a_roll_out_goes_again():
+    d = Dispatcher(DispatchConfig(verify_first=0, verify_rate=0.0, rollout_timeout=1.0))
+    d.handle(WorkerUp("a"), 0.0)
+    d.handle(WorkerUp("b"), 0.0)
+    out = sends(d.start_batch(1, 2, 0.0))
+    on_a = [s for s in out if s.worker == "a"][0]
+    gone = d.handle(WorkerDown("a"), 0.1)
+    assert Redispatched(on_a.index, "gone", "a") in gone
+    late = d.handle(Tick(), 5.0)  # b's roll-out passed its deadline
+    assert any(isinstance(a, Redispatched) and a.reason == "deadline" and a.worker == "b" for a in late)
+
+
+def test_handle_reports_spoofed_answers_and_incompatible_workers_once():
+    d = Dispatcher(DispatchConfig(verify_first=0, verify_rate=0.0, corroborate_errors=True))
+    d.handle(WorkerUp("a"), 0.0)
+    d.handle(CreditIn("a", "a", 1, numeric_class="x86"), 0.0)
+    d.handle(WorkerUp("arm"), 0.0)
+    d.set_run_class("x86", 0.0)
+    told = d.handle(CreditIn("arm", "arm", 1, numeric_class="aarch64"), 0.0)
+    assert Incompatible("arm", "aarch64") in told
+    assert not any(isinstance(a, Incompatible) for a in d.handle(CreditIn("arm", "arm", 2, numeric_class="aarch64"),
+                                                                  0.1))
+    (s,) = sends(d.start_batch(1, 1, 0.2))
+    asked = d.handle(ResultIn("run", "a", 1, s.index, s.attempt, ok=False, error="forged"), 0.3)
+    assert Verify(0) in asked
+    settled = d.handle(ReferenceIn(1, 0, fp(value(0)), value(0)), 0.4)
+    assert [a.evidence["kind"] for a in settled if isinstance(a, Spoofed)] == ["error"]
+    assert d.done and d.results() == [value(0)]
+    assert d.handle(ReferenceFailed(None, -1, "the checker is gone"), 0.5) == [
+        Fail("the learner's checker failed: the checker is gone")]

@@ -30,7 +30,7 @@ from skillbus.learn.loop import keep_flags, learn, task_demos
 from skillbus.learn.rollout import fingerprint, rollout
 from skillbus.runs.folder import read_run
 from skillbus.testing.harness import OTHER_CLASS
-from skillbus_learner.checker import ReferenceChecker
+from skillbus_learner.checker import CheckerAnswer, CheckerFailure, ReferenceChecker
 
 from .conftest import ROOT, wait_for
 from .test_distributed import TASK, finished_run, reference, task  # noqa: F401  (fixture)
@@ -55,11 +55,11 @@ class OtherClassEvaluator:
             self.process.check(0, i, np.array(w), keep)
         results: dict[int, object] = {}
         while len(results) < len(weights):
-            tag, key, payload = self.inbox.get(timeout=120)
-            if tag == "check_failed":
-                raise RuntimeError(payload)
-            if tag == "reference":
-                results[key[1]] = payload
+            event = self.inbox.get(timeout=120)
+            if isinstance(event, CheckerFailure):
+                raise RuntimeError(event.message)
+            if isinstance(event, CheckerAnswer):
+                results[event.index] = event.result
         return [results[i] for i in range(len(weights))]
 
     def close(self) -> None:

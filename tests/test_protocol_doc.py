@@ -649,7 +649,7 @@ def test_wrong_shape_ok_result_is_rejected_not_an_error_result(session):
     import time
 
     from skillbus.bus.wire import Result, Status
-    from skillbus_learner.bus import BusConfig, BusEvaluator
+    from skillbus_learner.bus import BusConfig, BusEvaluator, _Sample
 
     text = section_text("### What a mismatch does")
     assert ("an `ok` result whose `per_step` or `via_point_error` does not have the task's shape, or without the "
@@ -668,7 +668,7 @@ def test_wrong_shape_ok_result_is_rejected_not_an_error_result(session):
         wrong = Result(run_id="docwrongshape", batch=ev.batch, index=0, attempt=0, worker_id="w1", ok=True,
                        per_step=np.zeros(task.n_steps + 1), parts={"smoothness": 0.0},
                        via_point_error=np.zeros((1, 6)))
-        ev._handle(("result", "skillbus/result/docwrongshape", encode(wrong)))
+        ev._handle(_Sample("result", "skillbus/result/docwrongshape", encode(wrong)))
         assert (ev.rejected, ev.redispatched, ev.dispatcher.done) == (1, 0, False)
         ev._apply(ev.dispatcher.on_tick(now + BusConfig().rollout_timeout + 1.0))  # its deadline
         assert ev.redispatched == 1

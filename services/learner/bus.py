@@ -24,26 +24,70 @@ import secrets
 import threading
 import time
 from dataclasses import dataclass, replace
-from typing import Sequence
+from typing import Sequence, Union, assert_never
 
 import numpy as np
 
-from skillbus.bus.dispatch import DispatchConfig, Dispatcher, Fail, Quarantine, Send, Verify
+from skillbus.bus.dispatch import (
+    Action,
+    CreditIn,
+    DispatchConfig,
+    Dispatcher,
+    Event,
+    Fail,
+    Garbage,
+    Incompatible,
+    Quarantine,
+    Redispatched,
+    ReferenceFailed,
+    ReferenceIn,
+    Rejected,
+    ResultIn,
+    RunShape,
+    Send,
+    Spoofed,
+    Tick,
+    Verify,
+    WorkerDown,
+    WorkerUp,
+)
 from skillbus.bus.rollout_wire import from_message
-from skillbus.bus.transport import keys, put, serve_queries, subscribe_liveliness_to_queue, subscribe_to_queue
+from skillbus.bus.transport import keys, put, serve_queries, subscribe, subscribe_liveliness
 from skillbus.bus.wire import Credit, Job, MessageError, Result, Status, TaskBlob, decode, encode
 from skillbus.errors import SkillbusError, UsageError
 from skillbus.fpenv import numeric_class as own_numeric_class
+from skillbus.learn.loop import keep_flags
 from skillbus.learn.rollout import RolloutResult, fingerprint
 from skillbus.robot.model import N_JOINTS
 from skillbus.task.spec import Task
 
-from .checker import ReferenceChecker, RemoteChecker
+from .checker import CheckerAnswer, CheckerFailure, CheckerHello, ReferenceChecker, RemoteChecker
 
 __all__ = ["BusConfig", "BusEvaluator", "NoWorkersError", "IncompatibleWorkersError", "RolloutFailedError",
            "fingerprint"]
 
 log = logging.getLogger("skillbus.learner")
+
+
+@dataclass(frozen=True)
+class _Sample:
+    """A put on a key the learner subscribes to: ``what`` result or credit."""
+
+    what: str
+    key: str
+    payload: bytes
+
+
+@dataclass(frozen=True)
+class _Token:
+    """A worker's liveliness token came (alive) or went."""
+
+    key: str
+    alive: bool
+
+
+#: What the evaluator's inbox holds: Zenoh's samples and the checker's answers.
+_Item = Union[_Sample, _Token, CheckerHello, CheckerAnswer, CheckerFailure]
 
 
 class NoWorkersError(SkillbusError, RuntimeError):
@@ -183,7 +227,8 @@ class BusEvaluator:
         # the run id (which every job carries), a worker could tell which of its answers
         # will be checked and lie only in the others. Which ones are checked never changes
         # a learned weight, so the secret costs no determinism.
-        self.dispatcher = Dispatcher(config.dispatch(secrets.randbits(64)))
+        self.dispatcher = Dispatcher(config.dispatch(secrets.randbits(64)),
+                                     RunShape(run_id, task.n_steps, len(task.via_points), N_JOINTS))
         # Batch numbers start from the clock (microseconds): a learner resumed on the same
         # run id never mistakes a result meant for its killed predecessor for one of its own.
         self.batch = time.time_ns() // 1000
@@ -196,7 +241,6 @@ class BusEvaluator:
         self._keep: list[bool] = []
         self._tally = _Tally(log)
         self._told: dict[str, str] = {}  # workers of another class, logged once: id -> class
-        self._spoofed_told = 0
         # The run's reference: its numeric class, its trust checks and the corroboration of
         # error results (Verify). A child process here (on a thread it held the GIL and
         # starved the dispatch), or a remote checker; started now so that it is ready by the
@@ -212,11 +256,12 @@ class BusEvaluator:
         now = time.monotonic()
         for reply in session.liveliness().get(keys.workers, timeout=1.0):
             if reply.ok is not None:
-                self.dispatcher.on_alive(keys.last(str(reply.ok.key_expr)), now)
+                self.dispatcher.handle(WorkerUp(keys.last(str(reply.ok.key_expr))), now)
+        inbox = self.inbox
         self._subs = [
-            subscribe_to_queue(session, keys.result(run_id), self.inbox, "result"),
-            subscribe_to_queue(session, keys.credits, self.inbox, "credit"),
-            subscribe_liveliness_to_queue(session, keys.workers, self.inbox, "alive"),
+            subscribe(session, keys.result(run_id), lambda key, payload: inbox.put(_Sample("result", key, payload))),
+            subscribe(session, keys.credits, lambda key, payload: inbox.put(_Sample("credit", key, payload))),
+            subscribe_liveliness(session, keys.workers, lambda key, alive: inbox.put(_Token(key, alive))),
         ]
         served = [
             (keys.task(task.digest()), lambda: self._task_blob),
@@ -343,35 +388,6 @@ class BusEvaluator:
                  "" if cls == own else f"; this learner's own is {own}")
         self._apply(self.dispatcher.set_run_class(cls, time.monotonic()))
 
-    def _tell_incompatible(self) -> None:
-        """Log each worker of another class once, with both classes and how to fix it."""
-        for worker, cls in self.dispatcher.incompatible().items():
-            if worker in self._told:
-                continue
-            self._told[worker] = cls
-            if len(self._told) > 20:
-                self._tally("workers of another numeric class", logging.WARNING, "worker %s: another class", worker)
-                continue
-            log.warning("worker %s is of numeric class %s, not this run's %s: it gets no jobs of run %s (not a "
-                        "fault: its roll-outs differ in the last bits). Fix: run workers of the run's class (import "
-                        "skillbus before numpy, no SKILLBUS_NATIVE_FLOAT, the same numpy, pybullet and skillbus), "
-                        "or learn with `--checker ID` of a `skillbus checker` on a trusted machine of class %s",
-                        worker, cls or "(none announced: skillbus < 0.3?)", self.dispatcher.run_class, self.run_id,
-                        cls or "?")
-
-    def _tell_spoofed(self) -> None:
-        for e in self.dispatcher.spoofed[self._spoofed_told:]:
-            if e.get("kind") == "error":
-                self._tally("spoofed error results", logging.WARNING,
-                            "the error result for roll-out %d/%d under worker id %s is contradicted by %s: counted "
-                            "as spoofed", e["batch"], e["index"], e["worker"], e["contradicted_by"])
-            else:
-                self._tally("spoofed answers", logging.WARNING,
-                            "an answer to roll-out %d/%d under worker id %s was not the roll-out's, and another "
-                            "under that id was: counted as spoofed, and every later result under that id is checked",
-                            e["batch"], e["index"], e["worker"])
-        self._spoofed_told = len(self.dispatcher.spoofed)
-
     def close(self) -> None:
         self._tally.flush(force=True)
         self._stop.set()
@@ -390,23 +406,17 @@ class BusEvaluator:
             raise ValueError("this evaluator serves one task; got another")
         weights = np.asarray(weights, dtype=float)
         n = weights.shape[0]
-        keep = [bool(keep_execution)] * n if isinstance(keep_execution, (bool, np.bool_)) else list(keep_execution)
-        if len(keep) != n:
-            raise ValueError(f"keep_execution has {len(keep)} values for {n} roll-outs")
+        keep = keep_flags(keep_execution, n)
         if self.dispatcher.run_class is None:
             self._set_run_class()
         self.batch += 1
         self._weights, self._keep = weights, keep
-        self._apply(self.dispatcher.start_batch(self.batch, n, time.monotonic()))
+        self._apply(self.dispatcher.start_batch(self.batch, n, time.monotonic(), keep))
         waiting_since: float | None = None
         warned = False
         while not self.dispatcher.done:
             now = time.monotonic()
-            before = self.dispatcher.counts["redispatched"]
-            self._apply(self.dispatcher.on_tick(now))
-            if self.dispatcher.counts["redispatched"] > before:
-                log.warning("%d roll-out(s) of batch %d passed their deadline; sending them again",
-                            self.dispatcher.counts["redispatched"] - before, self.batch)
+            self._apply(self.dispatcher.handle(Tick(), now))
             if self.dispatcher.outstanding and not self.dispatcher.usable():
                 other = self.dispatcher.incompatible()
                 if waiting_since is None:
@@ -446,16 +456,17 @@ class BusEvaluator:
             deadline = self.dispatcher.next_deadline()
             timeout = 0.2 if deadline is None else min(0.2, max(0.0, deadline - now))
             try:
-                event = self.inbox.get(timeout=timeout)
+                item = self.inbox.get(timeout=timeout)
             except queue.Empty:
                 continue
-            self._handle(event)
+            self._handle(item)
         results = self.dispatcher.results()
         self.rollouts_done += n
         return results
 
     # ------------------------------------------------------------- actions
-    def _apply(self, actions: list) -> None:
+    def _apply(self, actions: list[Action]) -> None:
+        deadline: list[int] = []
         for action in actions:
             if isinstance(action, Send):
                 job = Job(self.run_id, self.batch, action.index, action.attempt, self.task.digest(),
@@ -464,6 +475,28 @@ class BusEvaluator:
             elif isinstance(action, Verify):
                 self._checker.check(self.batch, action.index, self._weights[action.index].copy(),
                                     self._keep[action.index])
+            elif isinstance(action, Redispatched):
+                if action.reason == "deadline":
+                    deadline.append(action.index)
+                elif action.reason == "gone":
+                    log.warning("worker %s is gone; sending roll-out %d/%d again", action.worker, self.batch,
+                                action.index)
+            elif isinstance(action, Rejected):
+                self._tally(f"rejected {action.what}s", logging.ERROR, "rejected a %s%s: %s", action.what,
+                            f" under worker id {action.claimed}" if action.claimed else "", action.reason)
+            elif isinstance(action, Spoofed):
+                e = action.evidence
+                if e.get("kind") == "error":
+                    self._tally("spoofed error results", logging.WARNING,
+                                "the error result for roll-out %d/%d under worker id %s is contradicted by %s: "
+                                "counted as spoofed", e["batch"], e["index"], e["worker"], e["contradicted_by"])
+                else:
+                    self._tally("spoofed answers", logging.WARNING,
+                                "an answer to roll-out %d/%d under worker id %s was not the roll-out's, and another "
+                                "under that id was: counted as spoofed, and every later result under that id is "
+                                "checked", e["batch"], e["index"], e["worker"])
+            elif isinstance(action, Incompatible):
+                self._tell_incompatible(action.worker, action.numeric_class)
             elif isinstance(action, Quarantine):
                 log.error("worker %s quarantined for run %s: its result for roll-out %d/%d does not match "
                           "the learner's own roll-out (fingerprints %s, expected %s); its results are discarded "
@@ -472,90 +505,69 @@ class BusEvaluator:
                           action.evidence["reference_fingerprint"][:12])
                 self.publish_status()
             elif isinstance(action, Fail):
-                self.publish_status(state="failed", message=action.message)
+                self.publish_status(state="failed", message=action.message[:500])
                 raise RolloutFailedError(action.message)
-
-    def _handle(self, event) -> None:
-        tag, key, payload = event
-        now = time.monotonic()
-        d = self.dispatcher
-        if tag == "alive":
-            worker = keys.last(key)
-            if payload:
-                self._apply(d.on_alive(worker, now))
             else:
-                before = d.counts["redispatched"]
-                lost = sorted(i for b, i, _ in d.workers[worker].in_flight if b == self.batch) \
-                    if worker in d.workers else []
-                actions = d.on_gone(worker, now)
-                for index in lost[: d.counts["redispatched"] - before]:
-                    log.warning("worker %s is gone; sending roll-out %d/%d again", worker, self.batch, index)
-                if not lost:
-                    log.info("worker %s is gone (nothing of this batch in flight there)", worker)
-                self._apply(actions)
+                assert_never(action)
+        if deadline:
+            log.warning("%d roll-out(s) of batch %d passed their deadline; sending them again", len(deadline),
+                        self.batch)
+
+    def _tell_incompatible(self, worker: str, cls: str) -> None:
+        """Log a worker of another class once, with both classes and how to fix it."""
+        self._told[worker] = cls
+        if len(self._told) > 20:
+            self._tally("workers of another numeric class", logging.WARNING, "worker %s: another class", worker)
             return
-        if tag == "hello":  # the checker's class (set before the first batch: _set_run_class)
+        log.warning("worker %s is of numeric class %s, not this run's %s: it gets no jobs of run %s (not a "
+                    "fault: its roll-outs differ in the last bits). Fix: run workers of the run's class (import "
+                    "skillbus before numpy, no SKILLBUS_NATIVE_FLOAT, the same numpy, pybullet and skillbus), "
+                    "or learn with `--checker ID` of a `skillbus checker` on a trusted machine of class %s",
+                    worker, cls or "(none announced: skillbus < 0.3?)", self.dispatcher.run_class, self.run_id,
+                    cls or "?")
+
+    # ------------------------------------------------------------- events in
+    def _handle(self, item: _Item) -> None:
+        """Decode one item of the inbox into the dispatcher's event, and apply its actions."""
+        now = time.monotonic()
+        event: Event
+        if isinstance(item, _Token):
+            worker = keys.last(item.key)
+            event = WorkerUp(worker) if item.alive else WorkerDown(worker)
+        elif isinstance(item, _Sample):
+            event = self._decode(item)
+        elif isinstance(item, CheckerHello):  # the class, set before the first batch (_set_run_class)
             return
-        if tag == "reference":
-            batch, index = key
-            if batch == self.batch:
-                self._apply(d.on_reference(index, fingerprint(payload), payload, now))
-                self._tell_spoofed()
-            return
-        if tag == "check_failed":
-            if key is None:
-                raise RolloutFailedError(f"the learner's checker failed: {payload}")
-            batch, index = key
-            if batch == self.batch:
-                self._apply(d.on_reference_failed(index, payload, now))
-            return
-        if tag == "credit":
-            try:
-                credit = decode(payload, Credit)
-            except MessageError as exc:
-                d.counts["rejected"] += 1
-                self._tally("rejected credits", logging.ERROR, "rejected a credit on %s: %s", key, exc)
-                return
-            if credit.worker_id != keys.last(key):
-                d.counts["rejected"] += 1
-                self._tally("rejected credits", logging.ERROR, "rejected a credit on %s naming worker %s", key,
-                            credit.worker_id)
-                return
-            self._apply(d.on_credit(credit.worker_id, credit.slots, credit.queued, now, credit.numeric_class))
-            self._tell_incompatible()
-            return
-        try:
-            result = decode(payload, Result)
-        except MessageError as exc:
-            d.counts["rejected"] += 1
-            self._tally("rejected results", logging.ERROR, "rejected a result on %s: %s", key, exc)
-            return
-        if result.run_id != self.run_id:
-            d.counts["rejected"] += 1
-            self._tally("rejected results", logging.ERROR, "rejected a result for run %s on %s", result.run_id, key)
-            return
-        ok, error = result.ok, result.error
-        problem = ""
-        if ok and (result.per_step.shape != (self.task.n_steps,)
-                   or result.via_point_error.shape != (len(self.task.via_points), N_JOINTS)):
-            problem = (f"result has per_step {result.per_step.shape} and via_point_error "
-                       f"{result.via_point_error.shape}, expected ({self.task.n_steps},) and "
-                       f"({len(self.task.via_points)}, {N_JOINTS})")
-        elif ok and result.execution is None and result.batch == self.batch \
-                and 0 <= result.index < len(self._keep) and self._keep[result.index]:
-            problem = "result without the execution asked for"
-        if problem:  # not an answer to the job (forged or broken): refused, the deadline re-sends
-            d.counts["rejected"] += 1
-            self._tally("rejected results", logging.ERROR, "rejected a result %d/%d under worker id %s: %s",
-                        result.batch, result.index, result.worker_id, problem)
-            return
-        if not ok:  # anyone may put one under any id: believed only if the learner's own roll-out fails too
+        elif isinstance(item, CheckerAnswer):
+            event = ReferenceIn(item.batch, item.index, fingerprint(item.result), item.result)
+        elif isinstance(item, CheckerFailure):
+            event = ReferenceFailed(item.batch, item.index, item.message)
+        else:
+            assert_never(item)
+        actions = self.dispatcher.handle(event, now)
+        if isinstance(event, WorkerDown) and not any(isinstance(a, Redispatched) for a in actions):
+            log.info("worker %s is gone (nothing of this batch in flight there)", event.worker)
+        if isinstance(event, ResultIn) and not event.ok and not any(isinstance(a, Rejected) for a in actions):
+            # Anyone may put one under any id: believed only if the learner's own roll-out fails too.
             self._tally("error results", logging.WARNING,
                         "an error result for roll-out %d/%d under worker id %s (believed only if the learner's own "
-                        "roll-out fails too): %s", result.batch, result.index, result.worker_id, error[:300])
-        rolled = from_message(result) if ok else None
-        fp = fingerprint(rolled) if rolled is not None else ""
-        actions = d.on_result(result.worker_id, result.batch, result.index, result.attempt, ok, error, fp,
-                              rolled, now, result.rollout_seconds, result.held_seconds)
+                        "roll-out fails too): %s", event.batch, event.index, event.worker, event.error[:300])
         self._apply(actions)
-        self._tell_spoofed()
+
+    def _decode(self, item: _Sample) -> Event:
+        """A put on a result or credit key as the dispatcher's event (Garbage if it does not decode)."""
+        if item.what == "credit":
+            try:
+                credit = decode(item.payload, Credit)
+            except MessageError as exc:
+                return Garbage("credit", item.key, str(exc))
+            return CreditIn(keys.last(item.key), credit.worker_id, credit.slots, credit.queued, credit.numeric_class)
+        try:
+            result = decode(item.payload, Result)
+        except MessageError as exc:
+            return Garbage("result", item.key, str(exc))
+        rolled = from_message(result) if result.ok else None
+        return ResultIn(result.run_id, result.worker_id, result.batch, result.index, result.attempt, result.ok,
+                        result.error, tuple(result.per_step.shape), tuple(result.via_point_error.shape),
+                        result.execution is not None, fingerprint(rolled) if rolled is not None else "", rolled,
+                        result.rollout_seconds, result.held_seconds)

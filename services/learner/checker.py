@@ -18,10 +18,10 @@ trusted (skillbus.bus.dispatch, rules 7 and 8), and a run's numeric class is tha
   (an ARM server, a CPU without AVX2), reached over the bus: the run's class is then
   that machine's, and workers of that class can serve the run (docs/security.md).
 
-Both answer on the evaluator's inbox with ``("hello", None, info)`` once the class is
-known, ``("reference", (batch, index), RolloutResult)`` for a check, and
-``("check_failed", (batch, index) or None, message)`` when a reference fails or the
-checker is gone (every check asked then and later fails: none is left unanswered).
+Both answer on the evaluator's inbox with a :class:`CheckerHello` once the class is
+known, a :class:`CheckerAnswer` for a check, and a :class:`CheckerFailure` when a
+reference fails or the checker is gone (every check asked then and later fails: none is
+left unanswered).
 """
 
 from __future__ import annotations
@@ -35,8 +35,9 @@ import subprocess
 import sys
 import threading
 import time
+from dataclasses import dataclass
 from multiprocessing.connection import Connection
-from typing import Any
+from typing import Any, Union
 
 import skillbus  # noqa: F401  (pins the floating point before numpy loads: this is the child's entry too)
 from skillbus.bus.rollout_wire import from_message
@@ -46,7 +47,8 @@ from skillbus.learn.rollout import check_finite, rollout, simulator
 from skillbus.robot.model import N_JOINTS
 from skillbus.task.spec import Task, TaskError, parse_served_task
 
-__all__ = ["CHECKER_NICE", "ReferenceChecker", "RemoteChecker"]
+__all__ = ["CHECKER_NICE", "ReferenceChecker", "RemoteChecker", "CheckerHello", "CheckerAnswer", "CheckerFailure",
+           "CheckerEvent"]
 
 #: How much the checker process yields to workers on the learner's machine (os.nice).
 #: A held result waits for its check at the end of a batch, when the workers wait for
@@ -56,6 +58,42 @@ __all__ = ["CHECKER_NICE", "ReferenceChecker", "RemoteChecker"]
 CHECKER_NICE = 10
 
 log = logging.getLogger("skillbus.learner")
+
+
+@dataclass(frozen=True)
+class CheckerHello:
+    """The checker is up: ``info`` is its skillbus.fpenv.describe() (its numeric class)."""
+
+    info: dict
+
+
+@dataclass(frozen=True)
+class CheckerAnswer:
+    """The reference roll-out of (batch, index)."""
+
+    batch: int
+    index: int
+    result: Any
+
+
+@dataclass(frozen=True)
+class CheckerFailure:
+    """The reference of (batch, index) failed, or (batch None) the checker is gone."""
+
+    batch: int | None
+    index: int
+    message: str
+
+
+CheckerEvent = Union[CheckerHello, CheckerAnswer, CheckerFailure]
+
+
+def _event(message: tuple) -> CheckerEvent:
+    """The child's ``(tag, key, payload)`` on the pipe as an inbox event."""
+    tag, key, payload = message
+    if tag == "reference":
+        return CheckerAnswer(key[0], key[1], payload)
+    return CheckerFailure(None if key is None else key[0], -1 if key is None else key[1], payload)
 
 
 # ------------------------------------------------------------------ the child process
@@ -154,7 +192,7 @@ class _Checker:
     def _set_hello(self, info: dict) -> None:
         self.info = info
         self._hello.set()
-        self.inbox.put(("hello", None, info))
+        self.inbox.put(CheckerHello(info))
 
     def _fail_all(self, message: str, pending: list[tuple[int, int]]) -> None:
         """The checker is gone: fail the checks in flight, now and later."""
@@ -162,8 +200,8 @@ class _Checker:
             if self._dead is None:
                 self._dead = message
             self._settled.set()
-        for key in pending:
-            self.inbox.put(("check_failed", key, message))
+        for batch, index in pending:
+            self.inbox.put(CheckerFailure(batch, index, message))
 
 
 class ReferenceChecker(_Checker):
@@ -204,7 +242,7 @@ class ReferenceChecker(_Checker):
                 self._requests.put((batch, index, weights, keep))
                 return
         # The child is gone: say so again, never leave a check unanswered.
-        self.inbox.put(("check_failed", (batch, index), self._dead))
+        self.inbox.put(CheckerFailure(batch, index, self._dead))
 
     def start(self) -> None:
         """Start the child (once)."""
@@ -248,7 +286,7 @@ class ReferenceChecker(_Checker):
                     conn.send(None)
                     return
                 conn.send(item)
-                self.inbox.put(conn.recv())
+                self.inbox.put(_event(conn.recv()))
         except (EOFError, OSError) as exc:
             if item is not None or not self._ready.is_set():
                 self._fail(item, f"the learner's checker process ended (exit code {self._exit_code()}): "
@@ -333,7 +371,7 @@ class RemoteChecker(_Checker):
                 job = Job(self.run_id, batch, index, self._sequence, self.task.digest(), weights, keep)
                 put(self.session, keys.check(self.checker_id), encode(job))
                 return
-        self.inbox.put(("check_failed", (batch, index), self._dead))
+        self.inbox.put(CheckerFailure(batch, index, self._dead or "the checker is gone"))
 
     def _gone(self, message: str) -> None:
         with self._lock:
@@ -381,15 +419,15 @@ class RemoteChecker(_Checker):
                 return  # not an answer to a check of ours (late, or not the checker's)
             del self._pending[key]
         if not result.ok:
-            self.inbox.put(("check_failed", key, f"the run's checker {self.checker_id}: {result.error}"))
+            self.inbox.put(CheckerFailure(*key, f"the run's checker {self.checker_id}: {result.error}"))
             return
         if (result.per_step.shape != (self.task.n_steps,)
                 or result.via_point_error.shape != (len(self.task.via_points), N_JOINTS)
                 or (pending[2] and result.execution is None)):
-            self.inbox.put(("check_failed", key, f"the run's checker {self.checker_id} answered a malformed "
-                                                 f"result (per_step {result.per_step.shape})"))
+            self.inbox.put(CheckerFailure(*key, f"the run's checker {self.checker_id} answered a malformed "
+                                                f"result (per_step {result.per_step.shape})"))
             return
-        self.inbox.put(("reference", key, from_message(result)))
+        self.inbox.put(CheckerAnswer(*key, from_message(result)))
 
     def close(self, timeout: float = 5.0) -> None:
         self._stop.set()

@@ -2,8 +2,11 @@
 
 Events go in, each with the time (``now``, seconds of any monotonic clock); actions come
 out. Nothing here touches Zenoh, threads or a clock: the learner's Zenoh adapter
-(skillbus_learner.bus.BusEvaluator) translates messages into events and actions into
-messages, and tests drive the same machine with a fake clock.
+(skillbus_learner.bus.BusEvaluator) decodes messages into events (:data:`Event`), hands
+them to :meth:`Dispatcher.handle`, and turns the actions (:data:`Action`) that come back
+into puts, checks, log lines and errors; tests drive the same machine with a fake clock. Every rule of
+acceptance (a credit under its own id, a result of this run, of the task's shapes, with
+the execution its job asked for) and every counter is the core's; the adapter keeps none.
 
 The rules, each tested in tests/test_dispatch.py:
 
@@ -93,16 +96,31 @@ import math
 import statistics
 from collections import deque
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Sequence, Union, assert_never
 
 from skillbus.errors import UsageError
 
 __all__ = [
     "DispatchConfig",
+    "RunShape",
+    "Event",
+    "WorkerUp",
+    "WorkerDown",
+    "CreditIn",
+    "ResultIn",
+    "Garbage",
+    "ReferenceIn",
+    "ReferenceFailed",
+    "Tick",
+    "Action",
     "Send",
     "Verify",
     "Fail",
     "Quarantine",
+    "Redispatched",
+    "Rejected",
+    "Spoofed",
+    "Incompatible",
     "Dispatcher",
     "WorkerStats",
 ]
@@ -162,6 +180,99 @@ class DispatchConfig:
             raise UsageError(f"probe_interval is {self.probe_interval!r}, expected > 0 s")
 
 
+@dataclass(frozen=True)
+class RunShape:
+    """What a result of the run must look like (rule 7): the run's id and the task's shapes."""
+
+    run_id: str
+    n_steps: int
+    n_via_points: int
+    n_joints: int = 6
+
+
+# ------------------------------------------------------------------------ events
+@dataclass(frozen=True)
+class WorkerUp:
+    """A worker's liveliness token appeared."""
+
+    worker: str
+
+
+@dataclass(frozen=True)
+class WorkerDown:
+    """A worker's liveliness token went."""
+
+    worker: str
+
+
+@dataclass(frozen=True)
+class CreditIn:
+    """A credit, put on the key of ``key_worker``."""
+
+    key_worker: str
+    worker: str
+    slots: int
+    queued: int = 0
+    numeric_class: str = ""
+
+
+@dataclass(frozen=True)
+class ResultIn:
+    """A result message, decoded: its ids, what it claims, and its numbers' fingerprint."""
+
+    run_id: str
+    worker: str
+    batch: int
+    index: int
+    attempt: int
+    ok: bool
+    error: str = ""
+    per_step_shape: tuple[int, ...] = ()
+    via_point_error_shape: tuple[int, ...] = ()
+    has_execution: bool = False
+    fingerprint: str = ""
+    result: Any = None
+    rollout_seconds: float = 0.0
+    held_seconds: float = 0.0
+
+
+@dataclass(frozen=True)
+class Garbage:
+    """A message that did not decode (``what``: result or credit)."""
+
+    what: str
+    key: str
+    reason: str
+
+
+@dataclass(frozen=True)
+class ReferenceIn:
+    """The checker's roll-out of (batch, index), after a :class:`Verify`."""
+
+    batch: int
+    index: int
+    fingerprint: str
+    result: Any
+
+
+@dataclass(frozen=True)
+class ReferenceFailed:
+    """The checker's roll-out of (batch, index) failed; ``batch`` None: the checker itself
+    is gone or could not start."""
+
+    batch: int | None
+    index: int
+    message: str
+
+
+@dataclass(frozen=True)
+class Tick:
+    """Time passed."""
+
+
+Event = Union[WorkerUp, WorkerDown, CreditIn, ResultIn, Garbage, ReferenceIn, ReferenceFailed, Tick]
+
+
 # ------------------------------------------------------------------------ actions
 @dataclass(frozen=True)
 class Send:
@@ -194,6 +305,43 @@ class Quarantine:
 
     worker: str
     evidence: dict
+
+
+@dataclass(frozen=True)
+class Redispatched:
+    """Roll-out ``index`` is queued to be sent again: ``reason`` gone, deadline, error or
+    quarantine; ``worker`` the one it was on (None if unknown)."""
+
+    index: int
+    reason: str
+    worker: str | None = None
+
+
+@dataclass(frozen=True)
+class Rejected:
+    """A message refused by the rules of acceptance (counted in ``rejected``): for the log."""
+
+    what: str
+    reason: str
+    claimed: str = ""  # the worker id it came under, if any
+
+
+@dataclass(frozen=True)
+class Spoofed:
+    """An answer under a worker's id that was not its own (evidence as in ``spoofed``)."""
+
+    evidence: dict
+
+
+@dataclass(frozen=True)
+class Incompatible:
+    """A live worker of another numeric class than the run's (first seen): it gets no job."""
+
+    worker: str
+    numeric_class: str
+
+
+Action = Union[Send, Verify, Fail, Quarantine, Redispatched, Rejected, Spoofed, Incompatible]
 
 
 # ------------------------------------------------------------------------ state
@@ -284,8 +432,9 @@ class Dispatcher:
     config : DispatchConfig
     """
 
-    def __init__(self, config: DispatchConfig | None = None) -> None:
+    def __init__(self, config: DispatchConfig | None = None, shape: RunShape | None = None) -> None:
         self.config = config or DispatchConfig()
+        self.shape = shape  # the rules of acceptance that need the run and its task (rule 7); None: none
         self.workers: dict[str, WorkerStats] = {}
         self.gone: set[str] = set()
         self.quarantined: list[dict] = []
@@ -297,6 +446,9 @@ class Dispatcher:
                        "errors_spoofed": 0, "credits_without_token": 0}
         self._unannounced: dict[str, tuple[int, int, str]] = {}  # id -> its credit, until its token (rule 1)
         self._claims: dict[int, list[dict]] = {}  # index -> error results not corroborated yet (rule 7)
+        self._keep: list[bool] = []  # the batch's roll-outs whose execution was asked for
+        self._requeued: list[Redispatched] = []  # made by _again, handed out by handle()
+        self._told_incompatible: set[str] = set()
         self.batch: int | None = None
         self._n = 0
         self._results: list[Any] = []
@@ -317,6 +469,73 @@ class Dispatcher:
         self._eta: dict[tuple[int, int], float] = {}  # when each dispatch is expected back
         self._last_now = 0.0
         self._cache: dict | None = None  # figures computed once per _dispatch call
+
+    # -------------------------------------------------------------- events
+    def handle(self, event: Event, now: float) -> list[Action]:
+        """One event in, the actions it calls for out (the typed face of the ``on_*`` methods,
+        with the rules of acceptance that need the run's shape)."""
+        spoofed = len(self.spoofed)
+        actions: list[Action]
+        if isinstance(event, WorkerUp):
+            actions = self.on_alive(event.worker, now)
+        elif isinstance(event, WorkerDown):
+            actions = self.on_gone(event.worker, now)
+        elif isinstance(event, CreditIn):
+            if event.worker != event.key_worker:
+                self.counts["rejected"] += 1
+                actions = [Rejected("credit", f"on the key of worker {event.key_worker} naming worker {event.worker}",
+                                    event.key_worker)]
+            else:
+                actions = self.on_credit(event.worker, event.slots, event.queued, now, event.numeric_class)
+        elif isinstance(event, ResultIn):
+            problem = self._refusal(event)
+            if problem:
+                self.counts["rejected"] += 1
+                actions = [Rejected("result", problem, event.worker)]
+            else:
+                actions = self.on_result(event.worker, event.batch, event.index, event.attempt, event.ok, event.error,
+                                         event.fingerprint, event.result, now, event.rollout_seconds,
+                                         event.held_seconds)
+        elif isinstance(event, Garbage):
+            self.counts["rejected"] += 1
+            actions = [Rejected(event.what, f"on {event.key}: {event.reason}")]
+        elif isinstance(event, ReferenceIn):
+            actions = self.on_reference(event.index, event.fingerprint, event.result, now) \
+                if event.batch == self.batch else []
+        elif isinstance(event, ReferenceFailed):
+            if event.batch is None:
+                actions = [Fail(f"the learner's checker failed: {event.message}")]
+            else:
+                actions = self.on_reference_failed(event.index, event.message, now) if event.batch == self.batch else []
+        elif isinstance(event, Tick):
+            actions = self.on_tick(now)
+        else:
+            assert_never(event)
+        out: list[Action] = [*self._requeued, *actions]
+        self._requeued = []
+        out += [Spoofed(e) for e in self.spoofed[spoofed:]]
+        for worker, cls in self.incompatible().items():
+            if worker not in self._told_incompatible:
+                self._told_incompatible.add(worker)
+                out.append(Incompatible(worker, cls))
+        return out
+
+    def _refusal(self, r: ResultIn) -> str:
+        """Why a result is not an answer to any job of this run (rule 7), or ""."""
+        shape = self.shape
+        if shape is None:
+            return ""
+        if r.run_id != shape.run_id:
+            return f"for run {r.run_id}, not this run's"
+        if r.ok and (r.per_step_shape != (shape.n_steps,)
+                     or r.via_point_error_shape != (shape.n_via_points, shape.n_joints)):
+            return (f"result {r.batch}/{r.index} has per_step {r.per_step_shape} and via_point_error "
+                    f"{r.via_point_error_shape}, expected ({shape.n_steps},) and ({shape.n_via_points}, "
+                    f"{shape.n_joints})")
+        if r.ok and not r.has_execution and r.batch == self.batch and 0 <= r.index < len(self._keep) \
+                and self._keep[r.index]:
+            return f"result {r.batch}/{r.index} without the execution asked for"
+        return ""
 
     # -------------------------------------------------------------- workers
     def on_alive(self, worker: str, now: float) -> list:
@@ -387,10 +606,15 @@ class Dispatcher:
         return sorted(w for w, s in self.workers.items() if s.alive and s.numeric_class is None)
 
     # -------------------------------------------------------------- batches
-    def start_batch(self, batch: int, n: int, now: float) -> list:
-        """A new batch of ``n`` roll-outs (indices 0..n-1); results of earlier ones are late."""
+    def start_batch(self, batch: int, n: int, now: float, keep: Sequence[bool] | None = None) -> list:
+        """A new batch of ``n`` roll-outs (indices 0..n-1); results of earlier ones are late.
+        ``keep``: which of them must come back with their execution (rule 7)."""
         self.batch = batch
         self._n = n
+        self._keep = [False] * n if keep is None else [bool(k) for k in keep]
+        self._requeued = []
+        if len(self._keep) != n:
+            raise ValueError(f"keep has {len(self._keep)} flags for {n} roll-outs")
         self._results = [None] * n
         self._done = [False] * n
         self._attempts = [0] * n
@@ -433,7 +657,7 @@ class Dispatcher:
             if deadline <= now and key in self._deadline:
                 del self._deadline[key]
                 self._forget(key, now)  # still counted on its worker a while: it may be stalled, not gone
-                self._again(key)
+                self._again(key, "deadline")
         return self._dispatch(now)
 
     def next_deadline(self) -> float | None:
@@ -480,13 +704,13 @@ class Dispatcher:
             if self.config.corroborate_errors:  # believed only if the learner's own roll-out fails too
                 self._claims.setdefault(index, []).append({"worker": worker, "attempt": attempt, "error": error[:200]})
                 if self._errors[index] < self.config.max_attempts:
-                    self._again(key)  # an honest error (a worker's fault) is worked around meanwhile
+                    self._again(key, "error")  # an honest error (a worker's fault) is worked around meanwhile
                 asked = self._verify(index) if index not in self._reference else self._settle_claims(index)
                 return asked + self._dispatch(now)
             if self._errors[index] >= self.config.max_attempts:
                 return [Fail(f"roll-out {index} of batch {batch} failed {self._errors[index]} times, "
                              f"last on {worker}: {error}")]
-            self._again(key)
+            self._again(key, "error")
             return self._dispatch(now)
         stats.results += 1
         if index in self._held:  # another worker's result for it is already held
@@ -683,13 +907,13 @@ class Dispatcher:
                 self._results[index] = None
                 del self._accepted_from[index]
                 self.counts["discarded"] += 1
-                self._again((index, self._attempts[index]))
+                self._again((index, self._attempts[index]), "quarantine")
         for index, held in list(self._held.items()):
             if held.worker == worker:
                 del self._held[index]
                 self.counts["discarded"] += 1
-                self._again((index, self._attempts[index]))
-        self._take_back(stats)
+                self._again((index, self._attempts[index]), "quarantine")
+        self._take_back(stats, "quarantine")
         return Quarantine(worker, evidence)
 
     def _accept(self, index: int, worker: str, result: Any, backup: bool,
@@ -716,12 +940,12 @@ class Dispatcher:
                 self.workers[owner].stale_until.setdefault((self.batch, *pending),
                                                            self._last_now + self.config.rollout_timeout)
 
-    def _take_back(self, stats: WorkerStats) -> None:
+    def _take_back(self, stats: WorkerStats, reason: str = "gone") -> None:
         """A worker gets no more work: its roll-outs of this batch in flight are queued again."""
         for batch, index, attempt in sorted(stats.in_flight):
             if batch == self.batch:
                 self._forget((index, attempt))
-                self._again((index, attempt))
+                self._again((index, attempt), reason)
         stats.in_flight.clear()
         stats.sent_at.clear()
         stats.stale_until.clear()
@@ -742,7 +966,7 @@ class Dispatcher:
         elif key3 in stats.in_flight:
             stats.stale_until[key3] = now + self.config.rollout_timeout
 
-    def _again(self, key: tuple[int, int]) -> None:
+    def _again(self, key: tuple[int, int], reason: str = "") -> None:
         """Queue roll-out ``index`` once more if it has no result and nothing else runs it."""
         index, attempt = key
         if self._done[index] or index in self._held or index in self._todo:
@@ -751,6 +975,7 @@ class Dispatcher:
             return  # another attempt (a backup) is still running
         self._attempts[index] = max(self._attempts[index], attempt) + 1
         self.counts["redispatched"] += 1
+        self._requeued.append(Redispatched(index, reason, self._owner.get(key)))
         self._todo.insert(0, index)
 
     def _measure(self, stats: WorkerStats, elapsed: float, rollout: float, held: float, now: float) -> None:

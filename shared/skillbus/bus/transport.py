@@ -52,6 +52,8 @@ __all__ = [
     "open_session",
     "keys",
     "put",
+    "subscribe",
+    "subscribe_liveliness",
     "subscribe_to_queue",
     "subscribe_liveliness_to_queue",
 ]
@@ -273,6 +275,25 @@ keys = _Keys()
 def put(session: zenoh.Session, key: str, payload: bytes) -> None:
     """Put with congestion control BLOCK: never silently dropped under load."""
     session.put(key, payload, congestion_control=zenoh.CongestionControl.BLOCK)
+
+
+def subscribe(session: zenoh.Session, key: str, on_payload: Callable[[str, bytes], None]):
+    """Subscriber whose callback hands ``(key, payload bytes)`` to ``on_payload``, which
+    must only enqueue (it runs on Zenoh's thread)."""
+
+    def on_sample(sample: zenoh.Sample) -> None:
+        on_payload(str(sample.key_expr), sample.payload.to_bytes())
+
+    return session.declare_subscriber(key, on_sample)
+
+
+def subscribe_liveliness(session: zenoh.Session, key: str, on_change: Callable[[str, bool], None]):
+    """Liveliness subscriber (with history) handing ``(key, alive)`` to ``on_change``."""
+
+    def on_sample(sample: zenoh.Sample) -> None:
+        on_change(str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT)
+
+    return session.liveliness().declare_subscriber(key, on_sample, history=True)
 
 
 def subscribe_to_queue(session: zenoh.Session, key: str, inbox: queue.Queue, tag: str):
