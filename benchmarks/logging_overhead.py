@@ -25,6 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
+from skillbus.runs.folder import RunFolder
 from skillbus_learner.run import LearnConfig, run
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -58,8 +59,8 @@ def main() -> None:
             off.append(times[False])
             ratios.append(times[True] / times[False])
             sizes.append((tmp / f"on{i}" / "recording.rrd").stat().st_size)
-            with np.load(tmp / f"on{i}" / "result.npz") as a, np.load(tmp / f"off{i}" / "result.npz") as b:
-                assert np.array_equal(a["weights"], b["weights"]), "logging changed the learned weights"
+            a, b = (RunFolder(tmp / f"{name}{i}").read_result() for name in ("on", "off"))
+            assert np.array_equal(a["weights"], b["weights"]), "logging changed the learned weights"
     result = {
         "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
         "commit": commit,

@@ -217,7 +217,6 @@ class _Bus:
         self.session = open_session(TransportConfig(connect=(endpoint,)))
         self.inbox: queue.Queue = queue.Queue()
         self.subs = []
-        self.stop = threading.Event()
         self.threads = []
 
     def subscribe(self, key: str):
@@ -227,7 +226,7 @@ class _Bus:
         key = keys.task(task.digest())
         q = self.session.declare_queryable(key)
         blob = encode(TaskBlob(task.digest(), task.source))
-        t = threading.Thread(target=serve_queries, args=(q, key, lambda: blob, self.stop), daemon=True)
+        t = threading.Thread(target=serve_queries, args=(q, key, lambda: blob), daemon=True)
         t.start()
         self.threads.append((t, q))
 
@@ -235,10 +234,9 @@ class _Bus:
         return self.inbox.get(timeout=timeout)
 
     def close(self) -> None:
-        self.stop.set()
         for t, q in self.threads:
+            q.undeclare()  # ends the thread's iteration
             t.join(2)
-            q.undeclare()
         for s in self.subs:
             s.undeclare()
         self.session.close()

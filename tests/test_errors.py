@@ -33,6 +33,7 @@ ERRORS = [
     ("skillbus.task.spec", "TaskError", ValueError),
     ("skillbus.task.cartesian", "CartesianError", ValueError),
     ("skillbus.runs.export", "ExportError", ValueError),
+    ("skillbus.runs.folder", "RunFolderError", ValueError),
     ("skillbus.demos.files", "DemoError", ValueError),
     ("skillbus.demos.fit", "DemoFitError", ValueError),
     ("skillbus.demos.rosbag", "JointNamesError", ValueError),
@@ -104,7 +105,7 @@ def test_debug_level_adds_the_traceback(tmp_path, capsys):
 @pytest.mark.parametrize("argv, message", [
     (["learn", "TASK", "--updates", "0"], "--updates is 0, expected at least 1"),
     (["learn", "TASK", "--resume", "RUN"], "give a TASK file to learn, or --resume RUN to continue a run, not both"),
-    (["summary", "RUN"], "is not a run folder (no run.json)"),  # an OSError (FileNotFoundError)
+    (["summary", "RUN"], "is not a run folder (no run.json)"),  # a RunFolderError
 ])
 def test_bad_options_and_missing_files_are_one_line(tmp_path, capsys, argv, message):
     argv = [str(TASK) if a == "TASK" else str(tmp_path) if a == "RUN" else a for a in argv]

@@ -235,7 +235,6 @@ class BusEvaluator:
         self.rollouts_done = 0
         self._started = time.monotonic()
         self._last_status = 0.0
-        self._stop = threading.Event()
         self._task_blob = encode(TaskBlob(task.digest(), task.source, task.profile_override))
         self._weights = np.zeros((0, 0))
         self._keep: list[bool] = []
@@ -269,7 +268,7 @@ class BusEvaluator:
         ]
         self._queryables = [session.declare_queryable(key) for key, _ in served]
         self._threads = [
-            threading.Thread(target=serve_queries, args=(q, key, answer, self._stop), daemon=True)
+            threading.Thread(target=serve_queries, args=(q, key, answer), daemon=True)
             for q, (key, answer) in zip(self._queryables, served)
         ]
         for t in self._threads:
@@ -390,14 +389,13 @@ class BusEvaluator:
 
     def close(self) -> None:
         self._tally.flush(force=True)
-        self._stop.set()
+        for q in self._queryables:  # ends their threads' iteration
+            q.undeclare()
         for t in self._threads:
             t.join(timeout=2.0)
         self._checker.close()
         for s in self._subs:
             s.undeclare()
-        for q in self._queryables:
-            q.undeclare()
 
     # ------------------------------------------------------------ evaluation
     def evaluate(self, task: Task, weights: np.ndarray,

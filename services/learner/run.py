@@ -13,7 +13,6 @@ import argparse
 import dataclasses
 import datetime as _dt
 import hashlib
-import json
 import logging
 import platform
 import sys
@@ -29,7 +28,7 @@ from skillbus.errors import UsageError
 from skillbus.learn.algorithms import ALGORITHMS
 from skillbus.learn.loop import InProcessEvaluator, LearnResult, learn
 from skillbus.robot.profiles import PROFILES
-from skillbus.runs.folder import RunWriter, default_run_dir
+from skillbus.runs.folder import RunFolder, default_run_dir
 from skillbus.task.spec import Task, load_task
 
 from .bus import BusConfig, BusEvaluator
@@ -118,7 +117,7 @@ def config_from_args(args: argparse.Namespace) -> LearnConfig:
     if (args.task is None) == (args.resume is None):
         raise UsageError("give a TASK file to learn, or --resume RUN to continue a run, not both")
     return LearnConfig(
-        task_path=args.task or args.resume / "task.toml",
+        task_path=args.task or RunFolder(args.resume).task_path,
         resume=args.resume,
         algorithm=args.algorithm,
         seed=args.seed,
@@ -180,7 +179,7 @@ class _RunViz:
         self.task = task
         self.t = task.time_grid()
         self.logger = RunLogger(
-            VizConfig(save=out / "recording.rrd", connect=cfg.rerun_connect, spawn=cfg.rerun_spawn, serve=cfg.rerun_serve),
+            VizConfig(save=RunFolder(out).recording_path, connect=cfg.rerun_connect, spawn=cfg.rerun_spawn, serve=cfg.rerun_serve),
             out.name, cfg.algorithm,
         )
         from skillbus.task.cartesian import Kinematics, via_point_tool_targets
@@ -227,7 +226,7 @@ def _check_demos(task: Task, demos, accept: bool) -> None:
         print(f"warning: {line}", file=sys.stderr)
 
 
-def _solve_cartesian(task: Task, demos, writer: RunWriter) -> Task:
+def _solve_cartesian(task: Task, demos, folder: RunFolder) -> Task:
     """The task with its Cartesian via-points solved (skillbus.task.cartesian), recorded in the
     run folder; a task whose Cartesian via-points carry joints has them checked."""
     if not task.has_cartesian:
@@ -244,7 +243,7 @@ def _solve_cartesian(task: Task, demos, writer: RunWriter) -> Task:
         print(f"solved {s.describe()}", file=sys.stderr)
         if s.warning():
             print(f"warning: {s.warning()}", file=sys.stderr)
-    writer.replace_task(resolved.source, {"task_digest": resolved.digest(), "task_input_digest": task.digest(),
+    folder.replace_task(resolved.source, {"task_digest": resolved.digest(), "task_input_digest": task.digest(),
                                           "cartesian": [s.to_dict() for s in solutions]})
     return resolved
 
@@ -283,28 +282,23 @@ def _final_arrays(task: Task, result: LearnResult) -> dict[str, np.ndarray]:
     }
 
 
-def _resume(cfg: LearnConfig, out: Path) -> tuple[LearnConfig, Task, RunWriter, dict, list]:
-    """What the interrupted run folder ``out`` holds: its config, task, writer, checkpoint, demos."""
+def _resume(cfg: LearnConfig, out: Path) -> tuple[LearnConfig, Task, RunFolder, dict, list]:
+    """What the interrupted run folder ``out`` holds: its config, task, folder, checkpoint, demos."""
     from skillbus.demos.formats import Demonstration
 
-    writer = RunWriter(out)
-    checkpoint = writer.read_checkpoint()
-    try:
-        meta = json.loads((out / "run.json").read_text())
-    except json.JSONDecodeError as exc:
-        raise UsageError(f"{out}/run.json is not valid JSON: {exc}") from None
+    folder = RunFolder(out)
+    checkpoint = folder.read_checkpoint()
+    meta = folder.read_meta()
     if meta.get("status") == "finished":
         raise UsageError(f"{out} is finished; nothing to resume")
-    task = load_task(out / "task.toml", profile=meta.get("profile_override"))
+    task = load_task(folder.task_path, profile=meta.get("profile_override"))
     if task.digest() != meta["task_digest"]:
         raise UsageError(f"{out}/task.toml does not match the run's task digest")
-    with np.load(out / "demos.npz", allow_pickle=False) as data:
-        n = len([k for k in data.files if k.startswith("t_")])
-        demos = [Demonstration(t=data[f"t_{i:03d}"], q=data[f"q_{i:03d}"], source="run folder") for i in range(n)]
-    cfg = dataclasses.replace(cfg, task_path=out / "task.toml", algorithm=meta["algorithm"], seed=meta["seed"],
+    demos = [Demonstration(t=t, q=q, source="run folder") for t, q in folder.read_demos()]
+    cfg = dataclasses.replace(cfg, task_path=folder.task_path, algorithm=meta["algorithm"], seed=meta["seed"],
                               updates=meta["max_updates"], out=out, demos="simulated")
-    writer.resume(int(checkpoint["curve"][-1]["update"]))
-    return cfg, task, writer, checkpoint, demos
+    folder.resume(int(checkpoint["curve"][-1]["update"]))
+    return cfg, task, folder, checkpoint, demos
 
 
 def run(cfg: LearnConfig) -> Path:
@@ -313,7 +307,7 @@ def run(cfg: LearnConfig) -> Path:
     demos = None
     if cfg.resume is not None:
         out = Path(cfg.resume)
-        cfg, task, writer, checkpoint, demos = _resume(cfg, out)
+        cfg, task, folder, checkpoint, demos = _resume(cfg, out)
         # run.json's max_updates (always written; None would stand for the task's, as in learn())
         max_updates = cfg.updates if cfg.updates is not None else task.learner.max_updates
         print(f"resuming {out} after update {int(checkpoint['curve'][-1]['update'])}", file=sys.stderr)
@@ -321,8 +315,8 @@ def run(cfg: LearnConfig) -> Path:
         task = load_task(cfg.task_path, profile=cfg.profile)
         out = cfg.out or default_run_dir(cfg.runs_root, task.name, cfg.algorithm, cfg.seed)
         max_updates = cfg.updates or task.learner.max_updates
-        writer = RunWriter(Path(out))
-        writer.start(
+        folder = RunFolder(Path(out))
+        folder.start(
             task.source,
             {
                 "task": task.name,
@@ -358,7 +352,7 @@ def run(cfg: LearnConfig) -> Path:
             demos = task_demos(task)
         # Cartesian via-points are solved against the ProMP of these demos, before any
         # worker is sent the task: the solved task is the one the run learns (and resumes).
-        task = _solve_cartesian(task, demos, writer)
+        task = _solve_cartesian(task, demos, folder)
         if cfg.distributed:
             run_id = run_id_of(Path(out))
             status = Status.initial(run_id, task.name, cfg.algorithm, cfg.seed, max_updates)
@@ -371,7 +365,7 @@ def run(cfg: LearnConfig) -> Path:
             bar = tqdm(total=max_updates, desc=f"{task.name} {cfg.algorithm}", unit="update", file=sys.stderr)
 
         def on_update(row: dict, mean_result, batch) -> None:
-            writer.add_update(row)
+            folder.add_update(row)
             if evaluator is not None:
                 evaluator.publish_status(state="running", update=int(row["update"]), cost=row["cost"],
                                          via_point_error=row["via_point_error"])
@@ -383,12 +377,12 @@ def run(cfg: LearnConfig) -> Path:
                 bar.set_postfix_str(f"cost {row['cost']:.4g}  via-point error {row['via_point_error']:.2e} rad")
 
         if checkpoint is None:
-            writer.write_demos(demos)  # at the start: a resumed run imitates the same demos
+            folder.write_demos(demos)  # at the start: a resumed run imitates the same demos
         if viz is not None:
             viz.setup(demos)
         result = learn(task, cfg.algorithm, cfg.seed, evaluator=evaluator or InProcessEvaluator(),
                        demos=demos, max_updates=max_updates, on_update=on_update, keep_mean_execution=viz is not None,
-                       resume=checkpoint, on_checkpoint=writer.checkpoint)
+                       resume=checkpoint, on_checkpoint=folder.checkpoint)
         bus_stats = None
         if evaluator is not None:
             evaluator.publish_status(state="finished")
@@ -408,7 +402,7 @@ def run(cfg: LearnConfig) -> Path:
             bus_stats["incompatible"] = evaluator.incompatible
     except BaseException as exc:
         failed = True
-        writer.fail(f"{type(exc).__name__}: {exc}")
+        folder.fail(f"{type(exc).__name__}: {exc}")
         raise
     finally:
         if bar is not None:
@@ -422,7 +416,7 @@ def run(cfg: LearnConfig) -> Path:
     last = result.curve[-1]
     best = result.best
     arrays = _final_arrays(task, result)
-    writer.finish(
+    folder.finish(
         arrays,
         {
             "finished": _dt.datetime.now(_dt.timezone.utc).isoformat(),

@@ -47,14 +47,13 @@ def _cmd_view(args: argparse.Namespace) -> int:
     """Open past runs in the Rerun viewer; several runs are overlaid in one view."""
     from pathlib import Path
 
+    from skillbus.runs.folder import RunFolder
     from skillbus.runs.viz import build_comparison, open_in_viewer
 
-    runs = [Path(r) for r in args.runs]
-    for r in runs:
-        if not (r / "run.json").is_file():
-            raise FileNotFoundError(f"{r} is not a run folder (no run.json)")
+    folders = [RunFolder.open(r) for r in args.runs]
+    runs = [f.path for f in folders]
     if len(runs) == 1 and args.out is None:
-        path = runs[0] / "recording.rrd"
+        path = folders[0].recording_path
     else:
         path = Path(args.out) if args.out else runs[0].parent / "comparison.rrd"
         labels = build_comparison(runs, path)

@@ -314,21 +314,15 @@ def subscribe_liveliness_to_queue(session: zenoh.Session, key: str, inbox: queue
     return session.liveliness().declare_subscriber(key, on_sample, history=True)
 
 
-def serve_queries(queryable, key: str, answer: Callable[[], bytes | None], stop) -> None:
+def serve_queries(queryable, key: str, answer: Callable[[], bytes | None]) -> None:
     """Answer the queries of a channel queryable declared on the concrete ``key``.
 
-    Runs in the calling thread until ``stop`` is set. Replies carry ``key`` itself (a
-    query may use wildcards, a reply must not); ``answer()`` gives the payload, or None
-    for no reply.
+    Blocks in the calling thread, one query at a time, until the queryable is undeclared
+    (zenoh's own idiom: iterating over its channel). Replies carry ``key`` itself (a query
+    may use wildcards, a reply must not); ``answer()`` gives the payload, or None for no
+    reply.
     """
-    while not stop.is_set():
-        try:
-            query = queryable.try_recv()
-        except Exception:  # the queryable was undeclared
-            return
-        if query is None:
-            stop.wait(0.01)
-            continue
+    for query in queryable:
         try:
             payload = answer()
             if payload is not None:

@@ -60,7 +60,6 @@ the same bytes (the .mcap names itself after its folder).
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import os
 import re
@@ -75,9 +74,10 @@ import numpy as np
 
 from skillbus.errors import SkillbusError
 from skillbus.files import atomic_write
-from skillbus.robot.profiles import GAIN_RANGE, LOOKAHEAD_RANGE, profile_defaults
 from skillbus.primitives.promp import BasisFunctions, trajectory
 from skillbus.robot.model import JOINT_NAMES, N_JOINTS, joint_limits
+from skillbus.robot.profiles import GAIN_RANGE, LOOKAHEAD_RANGE, profile_defaults
+from skillbus.runs.folder import RunFolder, RunFolderError
 
 __all__ = [
     "FORMATS",
@@ -306,27 +306,13 @@ def _fixed(values: np.ndarray) -> np.ndarray:
 
 
 def _read_run(run: Path) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
-    if not (run / "run.json").is_file():
-        raise ExportError(f"{run} is not a run folder (no run.json)")
+    """run.json and result.npz of a finished run; ExportError (from the folder's
+    RunFolderError) if ``run`` is not one."""
+    folder = RunFolder(run)
     try:
-        meta = json.loads((run / "run.json").read_text())
-    except json.JSONDecodeError as exc:
-        raise ExportError(f"{run}/run.json is not valid JSON: {exc}") from None
-    if not isinstance(meta, dict):
-        raise ExportError(f"{run}/run.json is not a run's record (a JSON object)")
-    status = meta.get("status")
-    if status != "finished":
-        why = f": {meta['error']}" if meta.get("error") else ""
-        raise ExportError(f"{run} has not finished (status {status!r}{why}); only a finished run's learned "
-                          "skill is exported")
-    if not (run / "result.npz").is_file():
-        raise ExportError(f"{run} says it finished but has no result.npz")
-    try:
-        with np.load(run / "result.npz", allow_pickle=False) as data:
-            arrays = {k: data[k] for k in data.files}
-    except Exception as exc:  # a truncated or foreign file: zipfile, OSError, ValueError
-        raise ExportError(f"{run}/result.npz cannot be read: {exc}") from None
-    return meta, arrays
+        return folder.read_meta(finished=True), folder.read_result()
+    except RunFolderError as exc:
+        raise ExportError(str(exc)) from exc
 
 
 def load_trajectory(run: str | Path, rate: float = 125.0, best: bool = False,
@@ -343,17 +329,19 @@ def load_trajectory(run: str | Path, rate: float = 125.0, best: bool = False,
 
     run = Path(run)
     meta, arrays = _read_run(run)
-    task = load_task(run / "task.toml", profile=meta.get("profile_override"))
+    folder = RunFolder(run)
+    result = f"{run}/{folder.result_path.name}"  # in messages, as the folder's own (RunFolderError)
+    task = load_task(folder.task_path, profile=meta.get("profile_override"))
     if task.digest() != meta.get("task_digest"):
         raise ExportError(f"{run}/task.toml does not match the run's task digest: it was edited after the run")
     policy = "best" if best else "final"
     key = "best_weights" if best else "weights"
     if key not in arrays:
-        raise ExportError(f"{run}/result.npz has no {key}")
+        raise ExportError(f"{result} has no {key}")
     weights = np.asarray(arrays[key], dtype=float)
     n_basis = task.promp.n_basis
     if weights.shape != (task.n_weights,) or not np.all(np.isfinite(weights)):
-        raise ExportError(f"{run}/result.npz: {key} have shape {weights.shape} or non-finite values, "
+        raise ExportError(f"{result}: {key} have shape {weights.shape} or non-finite values, "
                           f"expected {task.n_weights} finite weights")
     summary = meta.get("best" if best else "final") or {}
     stop = summary.get("protective_stop")
@@ -368,7 +356,7 @@ def load_trajectory(run: str | Path, rate: float = 125.0, best: bool = False,
         q_task, _, _ = trajectory(basis, weights, task.time_grid(), N_JOINTS)
         stored = arrays.get("q_commanded")
         if stored is None or stored.shape != q_task.shape or not np.allclose(stored, q_task, rtol=0, atol=1e-9):
-            raise ExportError(f"{run}/result.npz: the final weights do not give the stored q_commanded; "
+            raise ExportError(f"{result}: the final weights do not give the stored q_commanded; "
                               "the file is inconsistent and is not exported")
     n = round(task.skill.duration * time_scale * rate) + 1
     if n > MAX_SAMPLES:
@@ -928,7 +916,7 @@ def simulated_servo(run: str | os.PathLike) -> tuple[float, float, float] | None
 
     try:
         meta, _ = _read_run(Path(run))
-        task = load_task(Path(run) / "task.toml", profile=meta.get("profile_override"))
+        task = load_task(RunFolder(Path(run)).task_path, profile=meta.get("profile_override"))
     except Exception:  # noqa: BLE001 - reported by export_run with its own message
         return None
     if not task.sim.is_ur:

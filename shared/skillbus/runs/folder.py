@@ -7,10 +7,15 @@
     <run>/result.npz    ProMP, initial and final weights, final executed trajectory
     <run>/demos.npz     the demonstrations the ProMP was learned from
     <run>/checkpoint.json   the learner's state after the last update (--resume)
+    <run>/recording.rrd the Rerun recording (skillbus.runs.viz), unless the run was told not to
 
 curve.csv is appended and flushed after every update, so a run that is stopped keeps
 its curve so far; the other files are written when the run ends, each through a
 temporary file and an atomic rename, so a reader never sees half a file.
+
+:class:`RunFolder` is the one place that names these files: the learner writes a run
+through it, and resume, export, summary and view read one through it. A folder that is
+not a usable run raises :class:`RunFolderError`, whose message says what is wrong.
 """
 
 from __future__ import annotations
@@ -26,11 +31,11 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from skillbus.task.costs import PART_NAMES
-from skillbus.errors import UsageError
+from skillbus.errors import SkillbusError, UsageError
 from skillbus.files import atomic_write
+from skillbus.task.costs import PART_NAMES
 
-__all__ = ["RUN_FORMAT", "CURVE_COLUMNS", "RunWriter", "read_curve", "read_run", "default_run_dir"]
+__all__ = ["RUN_FORMAT", "CURVE_COLUMNS", "RunFolder", "RunFolderError", "read_curve", "read_run", "default_run_dir"]
 
 RUN_FORMAT = 1
 CURVE_COLUMNS = (
@@ -48,6 +53,22 @@ CURVE_COLUMNS = (
 _INT_COLUMNS = ("update", "rollouts", "batch_stops")
 _TEXT_COLUMNS = ("stop",)
 
+# The files of a run folder (the module docstring), named here only.
+_RUN = "run.json"
+_CURVE = "curve.csv"
+_RESULT = "result.npz"
+_TASK = "task.toml"
+_TASK_INPUT = "task.input.toml"
+_DEMOS = "demos.npz"
+_CHECKPOINT = "checkpoint.json"
+_RECORDING = "recording.rrd"
+
+
+class RunFolderError(SkillbusError, ValueError):
+    """A folder that is not a usable run: not a run folder (no run.json), a run.json that
+    is not valid JSON or not a JSON object, a run that has not finished where a finished
+    one is needed, or a result.npz that is missing or cannot be read."""
+
 
 def default_run_dir(root: str | Path, task_name: str, algorithm: str, seed: int) -> Path:
     """runs/<task>_<algorithm>_s<seed>_<UTC timestamp>."""
@@ -63,21 +84,103 @@ def _npz_bytes(arrays: dict[str, np.ndarray]) -> bytes:
 
 
 @dataclass
-class RunWriter:
-    """Writes one run folder. Create it, ``start()``, ``add_update()`` per update, ``finish()``."""
+class RunFolder:
+    """One run folder, to write or to read (the module docstring lists its files).
+
+    Writing a run: ``start()``, ``add_update()`` per update, ``checkpoint()``, then
+    ``finish()`` or ``fail()``; ``resume()`` reopens an interrupted one. Reading a run:
+    :meth:`open` (a folder that holds a run), ``read_meta()``, ``read_curve()``,
+    ``read_result()``. Creating the object touches no file.
+    """
 
     path: Path
 
+    def __post_init__(self) -> None:
+        self.path = Path(self.path)
+
+    # ------------------------------------------------------------------ reading
+    @classmethod
+    def open(cls, path: str | os.PathLike) -> RunFolder:
+        """The run folder at ``path``; RunFolderError if it holds no run (no run.json)."""
+        folder = cls(Path(path))
+        folder._run_json()
+        return folder
+
+    @property
+    def task_path(self) -> Path:
+        """The run's task file (the solved one, when Cartesian via-points were solved)."""
+        return self.path / _TASK
+
+    @property
+    def result_path(self) -> Path:
+        """The run's result.npz (:meth:`read_result`)."""
+        return self.path / _RESULT
+
+    @property
+    def recording_path(self) -> Path:
+        """Where the run's Rerun recording is saved (skillbus.runs.viz writes it)."""
+        return self.path / _RECORDING
+
+    def read_meta(self, finished: bool = False) -> dict[str, Any]:
+        """run.json, checked to be a JSON object; with ``finished``, of a finished run."""
+        path = self._run_json()
+        try:
+            meta = json.loads(path.read_text())
+        except json.JSONDecodeError as exc:
+            raise RunFolderError(f"{self.path}/{_RUN} is not valid JSON: {exc}") from None
+        if not isinstance(meta, dict):
+            raise RunFolderError(f"{self.path}/{_RUN} is not a run's record (a JSON object)")
+        status = meta.get("status")
+        if finished and status != "finished":
+            why = f": {meta['error']}" if meta.get("error") else ""
+            raise RunFolderError(f"{self.path} has not finished (status {status!r}{why})")
+        return meta
+
+    def read_result(self) -> dict[str, np.ndarray]:
+        """result.npz's arrays (a finished run's), by name."""
+        path = self.result_path
+        if not path.is_file():
+            raise RunFolderError(f"{self.path} says it finished but has no {_RESULT}")
+        try:
+            with np.load(path, allow_pickle=False) as data:
+                return {k: data[k] for k in data.files}
+        except Exception as exc:  # a truncated or foreign file: zipfile, OSError, ValueError
+            raise RunFolderError(f"{self.path}/{_RESULT} cannot be read: {exc}") from None
+
+    def read_curve(self) -> dict[str, np.ndarray]:
+        """curve.csv as columns, each an array of shape (n_rows,) (``stop``: strings, "" for
+        none); readable while the run goes (it needs no run.json)."""
+        with open(self.path / _CURVE, newline="") as f:
+            rows = list(csv.DictReader(f))
+        return {k: np.array([r.get(k) or "" for r in rows]) if k in _TEXT_COLUMNS
+                else np.array([float(r.get(k) or 0) for r in rows]) for k in CURVE_COLUMNS}
+
+    def read_checkpoint(self) -> dict[str, Any]:
+        path = self.path / _CHECKPOINT
+        if not path.is_file():
+            raise FileNotFoundError(f"{self.path} has no {_CHECKPOINT}: nothing to resume")
+        try:
+            return json.loads(path.read_text())
+        except json.JSONDecodeError as exc:
+            raise UsageError(f"{path} is not valid JSON: {exc}") from None
+
+    def read_demos(self) -> list[tuple[np.ndarray, np.ndarray]]:
+        """demos.npz: each demonstration's (t, q), in the order written."""
+        with np.load(self.path / _DEMOS, allow_pickle=False) as data:
+            n = len([k for k in data.files if k.startswith("t_")])
+            return [(data[f"t_{i:03d}"], data[f"q_{i:03d}"]) for i in range(n)]
+
+    # ------------------------------------------------------------------ writing
     def start(self, task_source: str, meta: dict[str, Any]) -> None:
         # The folder may exist already (deploy/local/up.sh puts the services' logs in
         # it), but never holds another run.
         self.path.mkdir(parents=True, exist_ok=True)
-        if (self.path / "run.json").exists():
-            raise FileExistsError(f"{self.path} already holds a run (run.json); choose another --out")
-        atomic_write(self.path / "task.toml", task_source.encode())
+        if (self.path / _RUN).exists():
+            raise FileExistsError(f"{self.path} already holds a run ({_RUN}); choose another --out")
+        atomic_write(self.path / _TASK, task_source.encode())
         self._meta = {"format": RUN_FORMAT, **meta, "status": "running"}
-        atomic_write(self.path / "run.json", json.dumps(self._meta, indent=2).encode())
-        self._curve = open(self.path / "curve.csv", "w", newline="")
+        self._write_meta()
+        self._curve = open(self.path / _CURVE, "w", newline="")
         self._writer = csv.DictWriter(self._curve, fieldnames=CURVE_COLUMNS)
         self._writer.writeheader()
         self._curve.flush()
@@ -86,39 +189,30 @@ class RunWriter:
         """The task after its Cartesian via-points were solved: task.toml becomes it (what
         workers and --resume read), the file as read is kept as task.input.toml, and
         ``meta`` (the new digest, the solutions) goes into run.json."""
-        if not (self.path / "task.input.toml").exists():
-            os.replace(self.path / "task.toml", self.path / "task.input.toml")
-        atomic_write(self.path / "task.toml", task_source.encode())
+        if not (self.path / _TASK_INPUT).exists():
+            os.replace(self.path / _TASK, self.path / _TASK_INPUT)
+        atomic_write(self.path / _TASK, task_source.encode())
         self._meta.update(meta)
-        atomic_write(self.path / "run.json", json.dumps(self._meta, indent=2).encode())
+        self._write_meta()
 
     def resume(self, last_update: int) -> dict[str, Any]:
         """Reopen an interrupted run: keep curve rows up to ``last_update``, append after."""
-        self._meta = json.loads((self.path / "run.json").read_text())
-        with open(self.path / "curve.csv", newline="") as f:
+        self._meta = self.read_meta()
+        with open(self.path / _CURVE, newline="") as f:
             rows = [r for r in csv.DictReader(f) if int(r["update"]) <= last_update]
-        self._curve = open(self.path / "curve.csv", "w", newline="")
+        self._curve = open(self.path / _CURVE, "w", newline="")
         self._writer = csv.DictWriter(self._curve, fieldnames=CURVE_COLUMNS)
         self._writer.writeheader()
         self._writer.writerows(rows)
         self._curve.flush()
         self._meta["status"] = "running"
         self._meta["resumed"] = self._meta.get("resumed", 0) + 1
-        atomic_write(self.path / "run.json", json.dumps(self._meta, indent=2).encode())
+        self._write_meta()
         return self._meta
 
     def checkpoint(self, state: dict[str, Any]) -> None:
         """The learner's state after an update, written durably (fsync, atomic rename)."""
-        atomic_write(self.path / "checkpoint.json", json.dumps(state).encode())
-
-    def read_checkpoint(self) -> dict[str, Any]:
-        path = self.path / "checkpoint.json"
-        if not path.is_file():
-            raise FileNotFoundError(f"{self.path} has no checkpoint.json: nothing to resume")
-        try:
-            return json.loads(path.read_text())
-        except json.JSONDecodeError as exc:
-            raise UsageError(f"{path} is not valid JSON: {exc}") from None
+        atomic_write(self.path / _CHECKPOINT, json.dumps(state).encode())
 
     def add_update(self, row: dict[str, float]) -> None:
         self._writer.writerow({k: int(row[k]) if k in _INT_COLUMNS else row[k] if k in _TEXT_COLUMNS
@@ -130,34 +224,37 @@ class RunWriter:
         for i, d in enumerate(demos):
             arrays[f"t_{i:03d}"] = d.t
             arrays[f"q_{i:03d}"] = d.q
-        atomic_write(self.path / "demos.npz", _npz_bytes(arrays))
+        atomic_write(self.path / _DEMOS, _npz_bytes(arrays))
 
     def finish(self, arrays: dict[str, np.ndarray], summary: dict[str, Any]) -> None:
         self._curve.close()
-        atomic_write(self.path / "result.npz", _npz_bytes(arrays))
+        atomic_write(self.path / _RESULT, _npz_bytes(arrays))
         self._meta.update(summary)
         self._meta["status"] = "finished"
-        atomic_write(self.path / "run.json", json.dumps(self._meta, indent=2).encode())
+        self._write_meta()
 
     def fail(self, reason: str) -> None:
         if not self._curve.closed:
             self._curve.close()
         self._meta.update({"status": "failed", "error": reason})
-        atomic_write(self.path / "run.json", json.dumps(self._meta, indent=2).encode())
+        self._write_meta()
+
+    def _run_json(self) -> Path:
+        path = self.path / _RUN
+        if not path.is_file():
+            raise RunFolderError(f"{self.path} is not a run folder (no {_RUN})")
+        return path
+
+    def _write_meta(self) -> None:
+        atomic_write(self.path / _RUN, json.dumps(self._meta, indent=2).encode())
 
 
 def read_curve(run: str | Path) -> dict[str, np.ndarray]:
-    """curve.csv as columns, each an array of shape (n_rows,) (``stop``: strings, "" for none)."""
-    with open(Path(run) / "curve.csv", newline="") as f:
-        rows = list(csv.DictReader(f))
-    return {k: np.array([r.get(k) or "" for r in rows]) if k in _TEXT_COLUMNS
-            else np.array([float(r.get(k) or 0) for r in rows]) for k in CURVE_COLUMNS}
+    """curve.csv as columns (:meth:`RunFolder.read_curve`)."""
+    return RunFolder(Path(run)).read_curve()
 
 
 def read_run(run: str | Path) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
-    """(run.json, result.npz arrays) of a finished run."""
-    run = Path(run)
-    meta = json.loads((run / "run.json").read_text())
-    with np.load(run / "result.npz", allow_pickle=False) as data:
-        arrays = {k: data[k] for k in data.files}
-    return meta, arrays
+    """(run.json, result.npz arrays) of a run (:meth:`RunFolder.read_meta`, :meth:`RunFolder.read_result`)."""
+    folder = RunFolder(Path(run))
+    return folder.read_meta(), folder.read_result()

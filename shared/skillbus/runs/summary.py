@@ -10,31 +10,25 @@ stops among all roll-outs, and wall time.
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import Sequence
 
-from skillbus.errors import UsageError
+from skillbus.runs.folder import RunFolder
 
 __all__ = ["read_summary", "format_summary"]
 
 
 def read_summary(run: str | Path) -> dict:
-    """The numbers of one finished run folder (run.json), with a clear error if it is not one."""
+    """The numbers of one finished run folder (run.json), with a clear error if it is not
+    one (:class:`skillbus.runs.folder.RunFolderError`)."""
     run = Path(run)
-    path = run / "run.json"
-    if not path.is_file():
-        raise FileNotFoundError(f"{run} is not a run folder (no run.json)")
-    try:
-        meta = json.loads(path.read_text())
-    except json.JSONDecodeError as exc:
-        raise UsageError(f"{path} is not valid JSON: {exc}") from None
-    if meta.get("status") != "finished":
-        raise UsageError(f"{run} has not finished (status {meta.get('status')!r})")
-    curve_rows = _curve(run)
+    folder = RunFolder(run)
+    meta = folder.read_meta(finished=True)
+    curve = folder.read_curve()
     tolerance = meta.get("tolerance", 1e-3)
-    reached = next((int(r["rollouts"]) for r in curve_rows if float(r["via_point_error"]) <= tolerance
-                    and not r.get("stop")), None)
+    reached = next((int(rollouts) for rollouts, error, stop in zip(curve["rollouts"], curve["via_point_error"],
+                                                                    curve["stop"]) if error <= tolerance and not stop),
+                   None)
     return {
         "run": run.name,
         "algorithm": meta["algorithm"],
@@ -48,13 +42,6 @@ def read_summary(run: str | Path) -> dict:
         "final_stop": (meta["final"].get("protective_stop") or {}).get("reason", ""),
         "wall_time_s": float(meta["wall_time_s"]),
     }
-
-
-def _curve(run: Path) -> list[dict]:
-    import csv
-
-    with open(run / "curve.csv", newline="") as f:
-        return list(csv.DictReader(f))
 
 
 def format_summary(rows: Sequence[dict]) -> str:

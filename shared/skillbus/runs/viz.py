@@ -394,18 +394,16 @@ def build_comparison(runs: Sequence[Path], out: Path) -> list[str]:
     algorithm (``<algorithm>_s<seed>`` when two runs share an algorithm), so PI2 and
     Bayesian-PI2 on the same task show in one view. Returns the labels.
     """
-    import json
+    from skillbus.runs.folder import RunFolder
 
-    from skillbus.runs.folder import read_curve
-
-    metas = [json.loads((Path(r) / "run.json").read_text()) for r in runs]
+    metas = [RunFolder(Path(r)).read_meta() for r in runs]
     algorithms = [m["algorithm"] for m in metas]
     labels = [a if algorithms.count(a) == 1 else f"{a}_s{m['seed']}" for a, m in zip(algorithms, metas)]
     rec = rr.RecordingStream(APP_ID, recording_id="compare-" + "-".join(Path(r).name for r in runs)[:200])
     rec.set_sinks(rr.FileSink(str(out)))
     rec.send_blueprint(blueprint(labels))
     for run, label in zip(runs, labels):
-        curve = read_curve(run)
+        curve = RunFolder(Path(run)).read_curve()
         updates = rr.TimeColumn("update", sequence=curve["update"].astype(int))
         series = {
             "cost/total": curve["cost"], "cost/smoothness": curve["smoothness"], "cost/via_point": curve["via_point"],

@@ -1,0 +1,57 @@
+"""What a run leaves and what is made of it: the run folder (run.json, curve.csv, result.npz),
+summaries of finished runs, their Rerun recordings, and the learned skill exported for a robot.
+
+Modules: ``export``, ``folder``, ``summary``, ``viz``. The names below
+are their faces, loaded on first use: importing the package loads none of its modules, so a
+command pays only for what it runs."""
+
+from __future__ import annotations
+
+import importlib
+from typing import Any
+
+#: name -> the module of this package that defines it
+_FACE = {
+    "APP_ID": "viz",
+    "CURVE_COLUMNS": "folder",
+    "ExportError": "export",
+    "ExportOptions": "export",
+    "ExportResult": "export",
+    "FORMATS": "export",
+    "JointTrajectoryPoints": "export",
+    "LimitViolation": "export",
+    "RUN_FORMAT": "folder",
+    "RunFolder": "folder",
+    "RunFolderError": "folder",
+    "RunLogger": "viz",
+    "SkillTrajectory": "export",
+    "VizConfig": "viz",
+    "WorkerLogger": "viz",
+    "check_trajectory": "export",
+    "default_run_dir": "folder",
+    "export_run": "export",
+    "format_summary": "summary",
+    "joint_trajectory_points": "export",
+    "limit_violations": "export",
+    "load_trajectory": "export",
+    "open_in_viewer": "viz",
+    "read_curve": "folder",
+    "read_run": "folder",
+    "read_summary": "summary",
+    "render": "export",
+    "ros2_message": "export",
+    "run_command": "export",
+    "write_ros2_bag": "export",
+}
+
+__all__ = sorted(_FACE)
+
+
+def __getattr__(name: str) -> Any:
+    if name in _FACE:
+        return getattr(importlib.import_module(f"{__name__}.{_FACE[name]}"), name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(_FACE))
