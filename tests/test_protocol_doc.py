@@ -857,7 +857,7 @@ def test_promp_basis_is_the_library_basis():
 def test_a_reused_job_id_replays_the_old_answer(session):
     from skillbus.bus.transport import keys
     from skillbus.bus.wire import Job, Result, TaskBlob
-    from skillbus_worker.worker import ANSWER_BYTES, ANSWERED_JOBS
+    from skillbus_worker.jobs import ANSWER_BYTES, ANSWERED_JOBS
 
     text = section_text("### `job` (")
     assert f"last {ANSWERED_JOBS} job ids (only answers of at most {ANSWER_BYTES // 1024} KiB" in text
@@ -887,7 +887,8 @@ def test_queued_jobs_limit_is_the_workers(session):
     from skillbus.bus.dispatch import DispatchConfig
     from skillbus.bus.wire import Job, Result
     from skillbus.errors import UsageError
-    from skillbus_worker.worker import MAX_BACKLOG, WorkerConfig
+    from skillbus_worker.jobs import MAX_BACKLOG
+    from skillbus_worker.worker import WorkerConfig
 
     limits = " ".join(row(table_rows("## 8. Limits"), "queued jobs")[1].split())
     security = " ".join(row(table_rows("## Limits a service enforces", path=SECURITY), "jobs waiting at a worker")[1]

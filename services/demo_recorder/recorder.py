@@ -12,12 +12,16 @@ SQLite is used from the service's main thread only; Zenoh's threads only enqueue
 from __future__ import annotations
 
 import argparse
+import contextlib
+import functools
 import logging
 import queue
 import signal
 import threading
 from dataclasses import dataclass
 from pathlib import Path
+
+import zenoh
 
 from skillbus.bus.demo_wire import demo_from_raw, item_from_stored, raw_from_item
 from skillbus.bus.ready import ReadyFile, add_ready_file_arg
@@ -26,7 +30,6 @@ from skillbus.bus.transport import (
     add_transport_args,
     keys,
     open_session,
-    subscribe_to_queue,
     transport_from_args,
 )
 from skillbus.bus.wire import DemoQuery, DemoReply, DemoUpload, MessageError, decode, encode
@@ -117,6 +120,10 @@ class _Recorder:
             return DemoReply(ok=False, error=str(exc))
 
 
+def _enqueue(inbox: queue.Queue, key: str, query: zenoh.Query) -> None:
+    inbox.put((key, query))
+
+
 def run(cfg: RecorderConfig, stop: threading.Event | None = None) -> int:
     stop = stop or threading.Event()
     if threading.current_thread() is threading.main_thread():
@@ -124,46 +131,38 @@ def run(cfg: RecorderConfig, stop: threading.Event | None = None) -> int:
             signal.signal(sig, lambda *_: stop.set())
     ready = ReadyFile(cfg.ready_file)
     store = DemoStore(cfg.db, insert_delay=cfg.insert_delay)
-    session = open_session(cfg.transport)
     recorder = _Recorder(store)
+    # Zenoh's threads only enqueue (a query, to be answered here, or an upload's bytes);
+    # this thread alone uses SQLite, blocking on the queue between requests.
     inbox: queue.Queue = queue.Queue()
     try:
-        queryables = [(k, session.declare_queryable(k)) for k in
-                      (keys.demos_add, keys.demos_list, keys.demos_get, keys.demos_delete)]
-        ingest = subscribe_to_queue(session, keys.demos_ingest, inbox, "ingest")
-        log.info("recorder serving %s (%d demonstrations, schema %d)", cfg.db, store.count(), store.schema_version)
-        print(f"skillbus recorder serving {cfg.db}", flush=True)
-        ready.write("recorder", db=str(cfg.db), demonstrations=store.count(), schema=store.schema_version)
-        while not stop.is_set():
-            busy = False
-            for key, q in queryables:
-                query = q.try_recv()
-                if query is None:
-                    continue
-                busy = True
+        with contextlib.ExitStack() as declared:
+            session = declared.enter_context(open_session(cfg.transport))
+            for key in (keys.demos_add, keys.demos_list, keys.demos_get, keys.demos_delete):
+                declared.enter_context(session.declare_queryable(key, functools.partial(_enqueue, inbox, key)))
+            declared.enter_context(session.declare_subscriber(
+                keys.demos_ingest, lambda sample: inbox.put((keys.demos_ingest, sample.payload.to_bytes()))))
+            log.info("recorder serving %s (%d demonstrations, schema %d)", cfg.db, store.count(), store.schema_version)
+            print(f"skillbus recorder serving {cfg.db}", flush=True)
+            ready.write("recorder", db=str(cfg.db), demonstrations=store.count(), schema=store.schema_version)
+            while not stop.is_set():
                 try:
-                    payload = query.payload.to_bytes() if query.payload is not None else None
-                    query.reply(key, encode(recorder.answer(key, payload)))
-                except Exception as exc:  # one bad request must not end the service
-                    log.error("failed to answer %s: %s", key, exc)
-                finally:
-                    query.drop()
-            try:
-                _, _, data = inbox.get_nowait()
-                busy = True
-                reply = recorder.answer(keys.demos_add, data)
-                if not reply.ok:
-                    log.error("refused an upload on %s: %s", keys.demos_ingest, reply.error)
-            except queue.Empty:
-                pass
-            if not busy:
-                stop.wait(0.005)
-        ingest.undeclare()
-        for _, q in queryables:
-            q.undeclare()
+                    key, item = inbox.get(timeout=0.2)
+                except queue.Empty:
+                    continue
+                if key == keys.demos_ingest:
+                    reply = recorder.answer(keys.demos_add, item)
+                    if not reply.ok:
+                        log.error("refused an upload on %s: %s", keys.demos_ingest, reply.error)
+                    continue
+                with item:  # the query: its replies go out when it is dropped, at the end of the block
+                    try:
+                        payload = item.payload.to_bytes() if item.payload is not None else None
+                        item.reply(key, encode(recorder.answer(key, payload)))
+                    except Exception as exc:  # one bad request must not end the service
+                        log.error("failed to answer %s: %s", key, exc)
     finally:
         ready.remove()
-        session.close()
         store.close()
         log.info("recorder stopped")
     return 0

@@ -36,9 +36,7 @@ import uuid
 from collections import OrderedDict
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable
-
-import msgpack
+from typing import Callable, assert_never
 
 from skillbus.bus.ready import ReadyFile, add_ready_file_arg
 from skillbus.bus.rollout_wire import to_message
@@ -52,26 +50,19 @@ from skillbus.bus.transport import (
     release_memory,
     transport_from_args,
 )
-from skillbus.bus.wire import LIMITS, Credit, Job, MessageError, Result, TaskBlob, decode, encode
+from skillbus.bus.wire import LIMITS, Credit, Job, MessageError, TaskBlob, decode, encode
 from skillbus.errors import UsageError
 from skillbus.fpenv import describe as describe_float
 from skillbus.fpenv import numeric_class
 from skillbus.learn.rollout import Solver, check_finite, rollout
 from skillbus.task.spec import Task, TaskError, parse_served_task
 
+from .jobs import Drop, JobBook, Refuse, Replay, Roll
+
 __all__ = ["WorkerConfig", "Role", "WORKER", "CHECKER", "add_arguments", "config_from_args", "run", "serve",
            "add_checker_arguments", "checker_config_from_args", "run_checker"]
 
 log = logging.getLogger("skillbus.worker")
-
-#: Jobs waiting in a worker's queue beyond which it refuses new ones (a learner never sends
-#: more than the worker's credit, so only a flood or a confused peer gets there).
-MAX_BACKLOG = 64
-#: Answers kept to de-duplicate jobs received twice (only answers up to ANSWER_BYTES are
-#: kept: at most 256 x 64 KiB = 16 MiB).
-ANSWERED_JOBS = 256
-ANSWER_BYTES = 64 * 1024
-
 
 @dataclass(frozen=True)
 class Role:
@@ -150,18 +141,6 @@ def new_worker_id() -> str:
     return f"{host}-{os.getpid()}-{uuid.uuid4().hex[:6]}"
 
 
-def _error_target(data: bytes) -> tuple[str, int, int, int] | None:
-    """(run_id, batch, index, attempt) of a job that failed to decode, if readable."""
-    try:
-        obj = msgpack.unpackb(data, raw=False)
-        ids = (obj["run_id"], obj["batch"], obj["index"], obj["attempt"])
-        Job.from_wire({**obj, "weights": {"dtype": "<f8", "shape": [0], "data": b""},
-                       "task_digest": "0" * 64, "keep_execution": False})
-        return ids
-    except Exception:
-        return None
-
-
 class _Worker:
     def __init__(self, cfg: WorkerConfig, worker_id: str, stop: threading.Event,
                  on_ready: Callable[[str], None] | None = None, role: Role = WORKER,
@@ -173,10 +152,7 @@ class _Worker:
         self.stop = stop
         self.on_ready = on_ready
         self.tasks: OrderedDict[str, Task] = OrderedDict()
-        self.served = 0
-        self.errors = 0
-        self.duplicates = 0
-        self.answered: OrderedDict[tuple, bytes] = OrderedDict()
+        self.book = JobBook(worker_id)  # the rules of its jobs (skillbus_worker.jobs)
         self.viz = None
         if cfg.rerun_connect:
             from skillbus.runs.viz import WorkerLogger
@@ -185,42 +161,40 @@ class _Worker:
 
     # ------------------------------------------------------------------ serving
     def serve(self) -> None:
-        session = open_session(self.cfg.transport)
         inbox: queue.Queue = queue.Queue()
+        self.numeric_class = numeric_class()  # announced in every credit (skillbus.fpenv)
+        # Each job is stamped with its arrival, for the time it waits here (Result.held_seconds);
+        # Zenoh's thread only enqueues, this thread handles (blocking on the queue).
         try:
-            self.numeric_class = numeric_class()  # announced in every credit (skillbus.fpenv)
-            token = session.liveliness().declare_token(self.role.token(self.worker_id))
-            # Each job is stamped with its arrival, for the time it waits here (Result.held_seconds).
-            sub = session.declare_subscriber(
-                self.role.jobs(self.worker_id),
-                lambda sample: inbox.put_nowait((time.perf_counter(), sample.payload.to_bytes())))
-            self.session = session
-            log.info("%s %s serving (pid %d), numeric class %s", self.role.name, self.worker_id, os.getpid(),
-                     self.numeric_class)
-            if self.on_ready is not None:
-                self.on_ready(self.worker_id)
-            fp = describe_float()
-            if not fp["pinned"]:  # only runs of its class use it (skillbus.bus.dispatch, rule 10)
-                log.warning("floating point not pinned (%s): this %s serves only runs of its numeric class",
-                            fp["note"], self.role.name)
-            self._credit(inbox)
-            while not self.stop.is_set():
-                try:
-                    arrived, data = inbox.get(timeout=self.cfg.credit_interval)
-                except queue.Empty:
-                    self._credit(inbox)
-                    continue
-                self._handle(data, backlog=inbox.qsize(), arrived=arrived)
-                if len(data) >= LARGE_MESSAGE_BYTES:  # no ordinary job is: a flood, or an attack
-                    del data
-                    release_memory()
+            with (open_session(self.cfg.transport) as session,
+                  session.liveliness().declare_token(self.role.token(self.worker_id)),
+                  session.declare_subscriber(
+                      self.role.jobs(self.worker_id),
+                      lambda sample: inbox.put_nowait((time.perf_counter(), sample.payload.to_bytes())))):
+                self.session = session
+                log.info("%s %s serving (pid %d), numeric class %s", self.role.name, self.worker_id, os.getpid(),
+                         self.numeric_class)
+                if self.on_ready is not None:
+                    self.on_ready(self.worker_id)
+                fp = describe_float()
+                if not fp["pinned"]:  # only runs of its class use it (skillbus.bus.dispatch, rule 10)
+                    log.warning("floating point not pinned (%s): this %s serves only runs of its numeric class",
+                                fp["note"], self.role.name)
                 self._credit(inbox)
-            sub.undeclare()
-            token.undeclare()
+                while not self.stop.is_set():
+                    try:
+                        arrived, data = inbox.get(timeout=self.cfg.credit_interval)
+                    except queue.Empty:
+                        self._credit(inbox)
+                        continue
+                    self._handle(data, backlog=inbox.qsize(), arrived=arrived)
+                    if len(data) >= LARGE_MESSAGE_BYTES:  # no ordinary job is: a flood, or an attack
+                        del data
+                        release_memory()
+                    self._credit(inbox)
         finally:
             if self.viz is not None:
                 self.viz.close()
-            session.close()
             log.info("worker %s stopped after %d roll-outs (%d errors)", self.worker_id, self.served, self.errors)
 
     def _credit(self, inbox: queue.Queue) -> None:
@@ -228,34 +202,44 @@ class _Worker:
         credit = Credit(self.worker_id, self.cfg.slots, inbox.qsize(), self.served, self.numeric_class)
         put(self.session, self.role.credit(self.worker_id), encode(credit))
 
+    @property
+    def served(self) -> int:
+        return self.book.served
+
+    @property
+    def errors(self) -> int:
+        return self.book.errors
+
+    @property
+    def duplicates(self) -> int:
+        return self.book.duplicates
+
     def _handle(self, data: bytes, backlog: int = 0, arrived: float | None = None) -> None:
-        try:
-            job = decode(data, Job)
-        except MessageError as exc:
-            self.errors += 1
-            log.error("rejected a job message: %s", exc)
-            target = _error_target(data)
-            if target is not None:
-                self._reply_error(*target, f"job rejected: {exc}")
-            return
-        job_id = (job.run_id, job.batch, job.index, job.attempt)
-        answered = self.answered.get(job_id)
-        if answered is not None:  # the same job again (a duplicate on the wire, a replay): same answer
-            self.answered.move_to_end(job_id)
-            self.duplicates += 1
-            log.info("job %s/%d/%d/%d answered before; sending the same result", *job_id)
-            put(self.session, self.role.results(job.run_id), answered)
-            return
-        if backlog > MAX_BACKLOG:  # a flood on our key: refuse, the learner sends it elsewhere
-            self.errors += 1
-            self._reply_error(job.run_id, job.batch, job.index, job.attempt,
-                              f"worker overloaded: {backlog} jobs waiting, more than {MAX_BACKLOG}")
-            return
+        """One job message: the book decides (skillbus_worker.jobs), this does the I/O."""
+        action = self.book.receive(data, backlog)
+        match action:
+            case Drop(error):
+                log.error("%s", error)
+                return
+            case Refuse(_, run_id, error, payload):
+                log.error("refused job %s/%d/%d/%d: %s", *action.job_id, error)
+                put(self.session, self.role.results(run_id), payload)
+                return
+            case Replay(job_id, run_id, payload):
+                log.info("job %s/%d/%d/%d answered before; sending the same result", *job_id)
+                put(self.session, self.role.results(run_id), payload)
+                return
+            case Roll(job):
+                self._roll(job, arrived)
+            case _:
+                assert_never(action)
+
+    def _roll(self, job: Job, arrived: float | None) -> None:
         try:
             task = self._task(job.task_digest)
-            expected = task.n_weights
-            if job.weights.shape != (expected,):
-                raise MessageError(f"weights have shape {job.weights.shape}, expected ({expected},) for task {task.name}")
+            wrong = self.book.check(job, task.n_weights, task.name)
+            if wrong is not None:
+                raise MessageError(wrong)
             log.debug("start %s/%d/%d/%d", job.run_id, job.batch, job.index, job.attempt)
             started = time.perf_counter()
             held = 0.0 if arrived is None else max(0.0, started - arrived)
@@ -263,35 +247,18 @@ class _Worker:
             elapsed = time.perf_counter() - started
             check_finite(r)
         except (MessageError, TaskError, ValueError, RuntimeError) as exc:
-            self.errors += 1
             log.error("job %s/%d/%d failed: %s", job.run_id, job.batch, job.index, exc)
             log.debug("traceback of the failed job %s/%d/%d:", job.run_id, job.batch, job.index, exc_info=True)
-            self._reply_error(job.run_id, job.batch, job.index, job.attempt, str(exc))
+            put(self.session, self.role.results(job.run_id), self.book.error(job, str(exc)).payload)
             return
         if job.keep_execution and r.execution is None:  # rollout(keep_execution=True) always returns it
             raise RuntimeError(f"roll-out {job.run_id}/{job.batch}/{job.index} returned no execution")
         result = to_message(r, job.run_id, job.batch, job.index, job.attempt, self.worker_id,
                             rollout_seconds=elapsed, held_seconds=held)
-        payload = encode(result)
-        put(self.session, self.role.results(job.run_id), payload)
-        self._remember(job_id, payload)
-        self.served += 1
+        put(self.session, self.role.results(job.run_id), self.book.answer(result))
         if self.viz is not None:
             self.viz.rollout(job.run_id, job.batch, elapsed)
         log.debug("done %s/%d/%d/%d in %.1f ms", job.run_id, job.batch, job.index, job.attempt, 1e3 * elapsed)
-
-    def _remember(self, job_id: tuple, payload: bytes) -> None:
-        """Keep the answers to the last ANSWERED_JOBS jobs (bounded memory)."""
-        if len(payload) > ANSWER_BYTES:
-            return  # an execution-carrying answer: a repeat is rolled out again instead
-        self.answered[job_id] = payload
-        while len(self.answered) > ANSWERED_JOBS:
-            self.answered.popitem(last=False)
-
-    def _reply_error(self, run_id: str, batch: int, index: int, attempt: int, error: str) -> None:
-        msg = Result(run_id=run_id, batch=batch, index=index, attempt=attempt,
-                     worker_id=self.worker_id, ok=False, error=error)
-        put(self.session, self.role.results(run_id), encode(msg))
 
     def _task(self, digest: str) -> Task:
         """The task of ``digest``: from the cache, or fetched once from its learner."""
