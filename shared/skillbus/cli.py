@@ -29,6 +29,9 @@ def _cmd_check(args: argparse.Namespace) -> int:
     task = load_task(args.task, profile=args.profile)
     print(f"task '{task.name}' ({args.task}) is valid; digest {task.digest()[:16]}; profile {task.sim.profile}")
     print(f"  {task.description}")
+    if task.uncertainty is not None:
+        for line in task.uncertainty.describe(task.sim):
+            print(f"  {line}")
     report = check_task(task)
     for line in report.lines():
         print(f"  {line}")

@@ -1,7 +1,7 @@
 """Learning: PI2, Bayesian-PI2, ILC, conditioning, CMA-ES and PI^BB, one roll-out (the Solver a worker runs), the
 learning loop, the task check.
 
-Modules: ``algorithms``, ``bbo``, ``check``, ``exploration``, ``loop``, ``pi2``, ``rollout``. The names below
+Modules: ``algorithms``, ``bbo``, ``check``, ``ensemble``, ``exploration``, ``loop``, ``pi2``, ``rollout``. The names below
 are their faces, loaded on first use: importing the package loads none of its modules, so a
 command pays only for what it runs."""
 
@@ -17,6 +17,7 @@ _FACE = {
     "CMAES": "bbo",
     "Conditioning": "algorithms",
     "EXPLORATIONS": "algorithms",
+    "EnsembleCost": "ensemble",
     "Evaluator": "loop",
     "ILC": "algorithms",
     "InProcessEvaluator": "loop",
@@ -31,9 +32,11 @@ _FACE = {
     "TaskCheck": "check",
     "check_finite": "rollout",
     "check_task": "check",
+    "combine": "ensemble",
     "commanded_trajectory": "rollout",
     "control_costs": "pi2",
     "cost_to_go": "pi2",
+    "ensemble_rollout": "ensemble",
     "exploration_factor": "algorithms",
     "fingerprint": "rollout",
     "heuristic_window": "algorithms",

@@ -56,12 +56,17 @@ def keep_flags(keep_execution: bool | Sequence[bool], n_rows: int) -> list[bool]
 
 
 class InProcessEvaluator:
-    """Roll-outs in this process, one after the other."""
+    """Roll-outs in this process, one after the other (a task with ``[uncertainty]``:
+    each candidate on all its arms, skillbus.learn.ensemble)."""
 
     def evaluate(self, task: Task, weights: np.ndarray,
                  keep_execution: bool | Sequence[bool] = False) -> list[RolloutResult]:
         weights = np.asarray(weights)
         flags = keep_flags(keep_execution, weights.shape[0])
+        if task.uncertainty is not None:  # each candidate on every arm of the ensemble
+            from skillbus.learn.ensemble import ensemble_rollout
+
+            return [ensemble_rollout(task, w, keep_execution=keep) for w, keep in zip(weights, flags)]
         return [rollout(task, w, keep_execution=keep) for w, keep in zip(weights, flags)]
 
 

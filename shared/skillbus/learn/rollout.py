@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import functools
 import hashlib
+from collections import OrderedDict
 from dataclasses import dataclass
 from typing import Protocol
 
@@ -28,7 +29,10 @@ from skillbus.task.spec import Task
 
 __all__ = ["RolloutResult", "Solver", "rollout", "commanded_trajectory", "simulator", "fingerprint", "check_finite"]
 
-_SIMULATORS: dict[SimConfig, UR5Sim] = {}
+_SIMULATORS: OrderedDict[SimConfig, UR5Sim] = OrderedDict()
+#: Simulators a process keeps (an ensemble's arms each need one); the least recently used
+#: beyond it is closed. A roll-out starts from the freshly loaded state whatever the cache.
+MAX_SIMULATORS = 16
 
 
 def simulator(config: SimConfig) -> UR5Sim:
@@ -36,6 +40,10 @@ def simulator(config: SimConfig) -> UR5Sim:
     sim = _SIMULATORS.get(config)
     if sim is None:
         sim = _SIMULATORS[config] = UR5Sim(config)
+        while len(_SIMULATORS) > MAX_SIMULATORS:
+            _SIMULATORS.popitem(last=False)[1].close()
+    else:
+        _SIMULATORS.move_to_end(config)
     return sim
 
 
@@ -55,6 +63,9 @@ class RolloutResult:
         The commanded positions, when the execution is kept.
     stop : ProtectiveStop or None
         UR profiles: the protective stop that ended the roll-out early.
+    arms : tuple of RolloutResult
+        A candidate on an ensemble (skillbus.learn.ensemble): its roll-out on each arm,
+        in ``Task.arms`` order, of which the fields above are combined; () for one arm.
     """
 
     cost: CostResult
@@ -62,6 +73,7 @@ class RolloutResult:
     execution: Execution | None = None
     q_commanded: np.ndarray | None = None
     stop: ProtectiveStop | None = None
+    arms: tuple[RolloutResult, ...] = ()
 
 
 class Solver(Protocol):

@@ -1,7 +1,7 @@
 """What a task asks: the task file and its digest, the learners' parameters, the cost (Eq. 17) and Cartesian
 via-points solved to joints.
 
-Modules: ``cartesian``, ``costs``, ``params``, ``spec``. The names below
+Modules: ``cartesian``, ``costs``, ``params``, ``spec``, ``uncertainty``. The names below
 are their faces, loaded on first use: importing the package loads none of its modules, so a
 command pays only for what it runs."""
 
@@ -13,6 +13,7 @@ from typing import Any
 #: name -> the module of this package that defines it
 _FACE = {
     "ALGORITHMS": "params",
+    "CORRECTIONS": "uncertainty",
     "CartesianError": "cartesian",
     "CartesianSolution": "cartesian",
     "CartesianTarget": "spec",
@@ -23,6 +24,7 @@ _FACE = {
     "ILC_PRIORS": "params",
     "Kinematics": "cartesian",
     "LearnerParams": "params",
+    "OBJECTIVES": "uncertainty",
     "ORIENTATION_TOLERANCE": "cartesian",
     "PART_NAMES": "costs",
     "POSITION_TOLERANCE": "cartesian",
@@ -32,10 +34,12 @@ _FACE = {
     "Task": "spec",
     "TaskError": "spec",
     "ToolSpec": "spec",
+    "Uncertainty": "uncertainty",
     "check_task_targets": "cartesian",
     "interpolate_state": "costs",
     "load_task": "spec",
     "parse_task": "spec",
+    "parse_uncertainty": "uncertainty",
     "resolve_task": "cartesian",
     "resolved_source": "cartesian",
     "solve_all": "cartesian",

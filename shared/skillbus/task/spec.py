@@ -7,6 +7,7 @@ error, never silently ignored.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import hashlib
 import json
@@ -24,6 +25,7 @@ from skillbus.robot.model import N_JOINTS
 from skillbus.robot.profiles import PROFILES, SimConfig, profile_defaults
 from skillbus.task.costs import CostWeights
 from skillbus.task.params import LearnerParams
+from skillbus.task.uncertainty import Uncertainty, parse_uncertainty
 
 __all__ = ["TaskError", "SkillSpec", "PrompSpec", "ToolSpec", "CartesianTarget", "Task", "load_task", "parse_task",
            "SCHEMA_VERSION", "FRAMES"]
@@ -130,6 +132,8 @@ class Task:
     #: skillbus.task.cartesian solves it (:attr:`resolved`, :meth:`require_resolved`).
     targets: tuple[CartesianTarget | None, ...] = ()
     tool: ToolSpec = ToolSpec()
+    #: The arms the skill must work on (``[uncertainty]``), or None: the nominal arm only.
+    uncertainty: Uncertainty | None = None
     source: str = field(default="", compare=False, repr=False)
     #: ``--profile`` given when the task was loaded: ``source`` plus this rebuild the task.
     profile_override: str | None = field(default=None, compare=False, repr=False)
@@ -180,7 +184,17 @@ class Task:
             "learner": self.learner.to_dict(),
             # Only when set: tasks without a tool keep the digests they had before it existed.
             **({"tool": {"tcp_offset": list(self.tool.tcp_offset)}} if self.tool != ToolSpec() else {}),
+            **({"uncertainty": self.uncertainty.to_dict()} if self.uncertainty is not None else {}),
         }
+
+    @functools.cached_property
+    def arms(self) -> tuple[SimConfig, ...]:
+        """The ensemble (``[uncertainty]``'s M arms, drawn with its seed); () without one."""
+        return () if self.uncertainty is None else self.uncertainty.draw(self.sim)
+
+    def on_arm(self, sim: SimConfig) -> Task:
+        """This task on one arm: ``sim`` instead of the nominal, no uncertainty (a roll-out's task)."""
+        return dataclasses.replace(self, sim=sim, uncertainty=None)
 
     def digest(self) -> str:
         """SHA-256 of the canonical JSON of :meth:`to_dict`: the task's identity on the bus."""
@@ -210,7 +224,8 @@ def _via_point_dict(v, target: CartesianTarget | None) -> dict[str, Any]:
 
 
 # ---------------------------------------------------------------------- parsing
-_TOP_KEYS = {"schema", "name", "description", "skill", "promp", "via_points", "cost", "sim", "learner", "tool"}
+_TOP_KEYS = {"schema", "name", "description", "skill", "promp", "via_points", "cost", "sim", "learner", "tool",
+             "uncertainty"}
 _REQUIRED_SECTIONS = ("skill", "via_points")
 
 
@@ -516,6 +531,14 @@ def _build(data: dict, text: str, profile_override: str | None = None) -> Task:
     if times != sorted(times) or len(set(times)) != len(times):
         _fail(f"via_points times {times} must be strictly increasing")
 
+    # [uncertainty]
+    uncertainty = None
+    if "uncertainty" in data:
+        try:
+            uncertainty = parse_uncertainty(data["uncertainty"], sim)
+        except ValueError as exc:
+            _fail(str(exc))
+
     return Task(
         name=name,
         description=description,
@@ -527,6 +550,7 @@ def _build(data: dict, text: str, profile_override: str | None = None) -> Task:
         cost=cost,
         sim=sim,
         learner=learner,
+        uncertainty=uncertainty,
         source=text,
         profile_override=profile_override,
     )

@@ -1,0 +1,160 @@
+"""A task's [uncertainty] (skillbus.task.uncertainty) and the ensemble learning on it (skillbus.learn.ensemble)."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from skillbus.learn.ensemble import combine, ensemble_rollout, rank
+from skillbus.learn.rollout import rollout
+from skillbus.robot.profiles import SimConfig
+from skillbus.task.spec import TaskError, parse_task
+
+ROOT = Path(__file__).resolve().parents[1]
+BASE = (ROOT / "tasks" / "paper_5_1.toml").read_text()
+TABLE = """
+[uncertainty]
+arms = 3
+seed = 7
+objective = "cvar"
+alpha = 0.5
+servo_lag = [-3.0, 3.0]
+command_delay_cycles = [1, 2]
+payload_mass = [0.0, 2.0]
+friction_scale = [0.5, 2.0]
+friction_compensation = [0.8, 1.0]
+"""
+
+
+def task_with(table: str = TABLE, profile: str = "ur5-cb3"):
+    return parse_task(BASE + table, profile=profile)
+
+
+def test_the_table_is_parsed_kept_in_the_digest_and_drawn_within_its_ranges():
+    task = task_with()
+    u = task.uncertainty
+    assert (u.arms, u.seed, u.objective, u.alpha, u.correction, u.worst_share) == (3, 7, "cvar", 0.5, "minimax", 2)
+    nominal = parse_task(BASE, profile="ur5-cb3")
+    assert nominal.uncertainty is None and nominal.arms == ()
+    assert "uncertainty" not in nominal.to_dict()  # a task without the table keeps its digest
+    assert task.digest() != nominal.digest()
+    assert task_with(TABLE.replace("seed = 7", "seed = 8")).digest() != task.digest()
+    assert task.to_dict()["uncertainty"]["servo_lag"] == [-3.0, 3.0]
+    arms = task.arms
+    assert len(arms) == 3 and all(isinstance(a, SimConfig) for a in arms)
+    assert len(set(arms)) == 3  # three different arms
+    for a in arms:
+        assert -3e-3 <= a.servo_lag - a.command_delay_cycles * a.control_dt - (
+            task.sim.servo_lag - task.sim.command_delay_cycles * task.sim.control_dt) <= 3e-3
+        assert a.command_delay_cycles in (1, 2) and 0 <= a.payload_mass <= 2
+        assert 0.8 <= a.friction_compensation <= 1.0
+        scale = a.viscous_friction[0] / task.sim.viscous_friction[0]
+        assert 0.5 <= scale <= 2.0
+        np.testing.assert_allclose(np.array(a.coulomb_friction) / np.array(task.sim.coulomb_friction), scale)
+        assert a.profile == "ur5-cb3" and a.control_rate == task.sim.control_rate  # the rest is the profile's
+    assert task.on_arm(arms[0]).sim == arms[0] and task.on_arm(arms[0]).uncertainty is None
+    # Another seed, another size: held-out arms (for a transfer report).
+    held = task.uncertainty.draw(task.sim, arms=5, seed=99)
+    assert len(held) == 5 and not set(held) & set(arms)
+    corners = task.uncertainty.corners(task.sim)
+    assert len(corners) == 32  # five parameters, each at its two ends
+    assert {c.payload_mass for c in corners} == {0.0, 2.0}
+
+
+def test_the_ensemble_drawn_is_identical_in_every_process():
+    code = ("import skillbus; from pathlib import Path; from skillbus.task.spec import parse_task; "
+            f"t = parse_task(Path({str(ROOT / 'tasks' / 'paper_5_1.toml')!r}).read_text() + {TABLE!r}, "
+            "profile='ur5-cb3'); "
+            "print(repr([sorted((k, v.hex() if isinstance(v, float) else repr(v)) for k, v in a.__dict__.items()) "
+            "for a in t.arms]))")
+    here = repr([sorted((k, v.hex() if isinstance(v, float) else repr(v)) for k, v in a.__dict__.items())
+                 for a in task_with().arms])
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, timeout=120)
+    assert out.stdout.strip() == here
+
+
+@pytest.mark.parametrize(("table", "message"), [
+    ("[uncertainty]\nservo_lag = [-1.0, 1.0]\nlag = [0, 1]\n", "unknown key 'uncertainty.lag'"),
+    ("[uncertainty]\npayload_mass = [2.0, 1.0]\n", "uncertainty.payload_mass is [2, 1]: an empty range"),
+    ("[uncertainty]\npayload_mass = [-0.5, 1.0]\n", "outside the valid range [0, 10] (a mass is >= 0)"),
+    ("[uncertainty]\nfriction_scale = [-1.0, 1.0]\n", "a scale of the friction is >= 0"),
+    ("[uncertainty]\nservo_lookahead_time = [0.01, 0.05]\n", "outside servoj's range [0.03, 0.2]"),
+    ("[uncertainty]\nservo_gain = [50, 500]\n", "outside servoj's range [100, 2000]"),
+    ("[uncertainty]\ncommand_delay_cycles = [1.5, 2]\n", "expected two integers"),
+    ("[uncertainty]\npayload_mass = 1.0\n", "expected a range [low, high]"),
+    ("[uncertainty]\narms = 0\npayload_mass = [0, 1]\n", "uncertainty.arms is 0, expected an integer in [1, 64]"),
+    ("[uncertainty]\nobjective = \"median\"\npayload_mass = [0, 1]\n", "expected one of: mean, cvar, worst"),
+    ("[uncertainty]\nalpha = 0.5\npayload_mass = [0, 1]\n", "alpha applies to objective 'cvar'"),
+    ("[uncertainty]\nobjective = \"cvar\"\nalpha = 0\npayload_mass = [0, 1]\n", "expected a share in (0, 1]"),
+    ("[uncertainty]\narms = 4\n", "declares no parameter"),
+    # -30 ms through the look-ahead filter of 26.5 ms: a negative time constant.
+    ("[uncertainty]\nservo_lag = [-30.0, 0.0]\n", "sim.servo_lag_per_lookahead is"),
+])
+def test_bad_tables_are_refused_with_what_was_expected(table, message):
+    with pytest.raises(TaskError) as err:
+        task_with(table)
+    assert message in str(err.value), str(err.value)
+
+
+def test_the_ideal_profile_has_no_uncertainty():
+    with pytest.raises(TaskError, match="uncertainty applies to the UR profiles"):
+        task_with("[uncertainty]\npayload_mass = [0, 1]\n", profile="ideal")
+
+
+def test_a_candidate_on_the_ensemble_is_its_arms_combined_by_the_objective():
+    task = task_with("[uncertainty]\narms = 3\nseed = 2\nobjective = \"mean\"\nservo_lag = [-3.0, 3.0]\n"
+                     "payload_mass = [0.0, 2.0]\n")
+    from skillbus.learn.loop import imitate, task_demos
+
+    weights = imitate(task, task_demos(task)).mean
+    arms = [rollout(task.on_arm(a), weights) for a in task.arms]
+    r = ensemble_rollout(task, weights)
+    assert len(r.arms) == 3
+    for got, want in zip(r.arms, arms, strict=True):  # each arm's roll-out, bit for bit
+        assert np.array_equal(got.cost.per_step, want.cost.per_step)
+    assert np.array_equal(r.cost.per_step, np.mean(np.stack([a.cost.per_step for a in arms]), axis=0))
+    errors = np.stack([a.cost.via_point_error for a in arms])
+    assert np.array_equal(r.cost.via_point_error, errors.mean(axis=0))  # the mean correction
+    assert r.cost.max_via_point_error == max(a.cost.max_via_point_error for a in arms)  # the curve sees the worst
+    # worst / cvar: the highest-cost arm alone; minimax: the middle of the arms' errors.
+    worst = task_with("[uncertainty]\narms = 3\nseed = 2\nobjective = \"worst\"\nservo_lag = [-3.0, 3.0]\n"
+                      "payload_mass = [0.0, 2.0]\n")
+    w = combine(worst, arms)
+    head = max(range(3), key=lambda i: arms[i].cost.total)
+    assert rank(worst, arms)[0] == head
+    assert np.array_equal(w.cost.per_step, arms[head].cost.per_step)
+    assert np.array_equal(w.cost.via_point_error, 0.5 * (errors.max(axis=0) + errors.min(axis=0)))
+    with pytest.raises(ValueError, match="2 arm results for task 'paper_5_1', expected its 3 arms"):
+        combine(worst, arms[:2])
+
+
+def test_a_stopped_or_missing_arm_ranks_worst_whatever_its_cost():
+    task = task_with("[uncertainty]\narms = 3\nobjective = \"worst\"\npayload_mass = [0.0, 2.0]\n")
+    from skillbus.learn.rollout import RolloutResult
+    from skillbus.robot.profiles import ProtectiveStop
+    from skillbus.task.costs import CostResult
+
+    def result(total: float, error: float, stop: bool = False) -> RolloutResult:
+        cost = CostResult(per_step=np.full(task.n_steps, total / task.n_steps), parts={"smoothness": total},
+                          via_point_error=np.full((1, 6), error))
+        return RolloutResult(cost, 0.0, stop=ProtectiveStop("floor contact", 5, 0.04) if stop else None)
+
+    cheap_miss, costly_pass, stopped = result(1.0, 5e-3), result(100.0, 1e-4), result(0.5, 1e-4, stop=True)
+    assert rank(task, [cheap_miss, costly_pass, stopped]) == [2, 0, 1]
+    combined = combine(task, [cheap_miss, costly_pass, stopped])
+    assert combined.stop is not None and combined.cost.total == 0.5
+
+
+def test_ensemble_learning_is_bit_identical_run_to_run():
+    from skillbus.learn.loop import learn
+
+    task = task_with("[uncertainty]\narms = 2\nseed = 3\nobjective = \"mean\"\nservo_lag = [-2.0, 2.0]\n")
+    a = learn(task, "ilc", 0, max_updates=2)
+    b = learn(task, "ilc", 0, max_updates=2)
+    assert np.array_equal(a.weights, b.weights)
+    assert [row["via_point_error"] for row in a.curve] == [row["via_point_error"] for row in b.curve]
+    assert len(a.final.arms) == 2
