@@ -158,3 +158,31 @@ def test_ensemble_learning_is_bit_identical_run_to_run():
     assert np.array_equal(a.weights, b.weights)
     assert [row["via_point_error"] for row in a.curve] == [row["via_point_error"] for row in b.curve]
     assert len(a.final.arms) == 2
+
+
+def test_transfer_reports_a_runs_skill_on_held_out_arms_and_records_it(tmp_path):
+    import json
+
+    from skillbus.runs.folder import RunFolder
+    from skillbus.runs.transfer import HELD_OUT_SEED_OFFSET, format_transfer, transfer
+
+    run = tmp_path / "run"
+    learn = subprocess.run([sys.executable, "-m", "skillbus.cli", "learn", str(ROOT / "tasks" / "paper_5_1.toml"),
+                            "--profile", "ur5-cb3", "--algorithm", "ilc", "--updates", "1", "--no-rerun", "--no-progress",
+                            "--out", str(run)], capture_output=True, text=True, timeout=300)
+    assert learn.returncode == 0, learn.stderr
+    arms_from = tmp_path / "arms.toml"
+    arms_from.write_text(BASE + "[uncertainty]\narms = 4\nseed = 5\nservo_lag = [-3.0, 3.0]\n")
+    report = transfer(run, arms=2, uncertainty_from=arms_from)
+    assert json.loads((run / "run.json").read_text())["transfer"] == json.loads(json.dumps(report))
+    assert (report["seed"], report["drawn"], report["corners"]) == (5 + HELD_OUT_SEED_OFFSET, 2, 2)
+    final = next(p for p in report["policies"] if p["policy"] == "final")
+    # The same numbers as rolling the final weights out on those arms here.
+    task = parse_task(BASE + "[uncertainty]\narms = 4\nseed = 5\nservo_lag = [-3.0, 3.0]\n", profile="ur5-cb3")
+    held = list(task.uncertainty.draw(task.sim, arms=2, seed=report["seed"])) + list(task.uncertainty.corners(task.sim))
+    weights = RunFolder(run).read_result()["weights"]
+    errors = [rollout(task.on_arm(a), weights).cost.max_via_point_error for a in held]
+    assert final["worst"] == max(errors) and final["median"] == float(np.median(errors))
+    assert final["arms"] == 4 and "final" in format_transfer(run, report)
+    with pytest.raises(Exception, match="has no \\[uncertainty\\] table"):
+        transfer(run)

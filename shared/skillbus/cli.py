@@ -114,6 +114,30 @@ def _summary_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("runs", nargs="+", help="run folders")
 
 
+def _transfer_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("run", help="a finished run folder")
+    p.add_argument("--arms", type=int, default=50, help="held-out arms to draw (default 50), besides the corners")
+    p.add_argument("--seed", type=int, default=None,
+                   help="seed of the held-out draw (default: the table's seed + 1000003, never the arms learned on)")
+    p.add_argument("--no-corners", action="store_true", help="only the drawn arms, not the corners of the ranges")
+    p.add_argument("--arms-from", metavar="TASK", default=None,
+                   help="a task file whose [uncertainty] gives the arms (default: the run's own task's)")
+    p.add_argument("--no-record", action="store_true", help="print only; do not write the report into run.json")
+
+
+def _cmd_transfer(args: argparse.Namespace) -> int:
+    """How a finished run's skill does on held-out arms (skillbus.runs.transfer)."""
+    from skillbus.errors import UsageError
+    from skillbus.runs.transfer import format_transfer, transfer
+
+    if not 1 <= args.arms <= 1000:
+        raise UsageError(f"--arms is {args.arms}, expected 1 to 1000 held-out arms")
+    report = transfer(args.run, arms=args.arms, seed=args.seed, corners=not args.no_corners,
+                      uncertainty_from=args.arms_from, record=not args.no_record)
+    print(format_transfer(args.run, report))
+    return 0
+
+
 def _export_args(p: argparse.ArgumentParser) -> None:
     # Defaults (None) and validation live in skillbus.runs.export, imported only when this runs.
     p.add_argument("run", help="run folder")
@@ -151,6 +175,9 @@ _TOOLS: dict[str, Command] = {
     "view": Command("open past runs in the Rerun viewer (several: overlaid curves)", _view_args, _cmd_view, order=80),
     "summary": Command("one line per finished run: errors, roll-outs, protective stops, time", _summary_args,
                        _cmd_summary, order=90),
+    "transfer": Command("a finished run's skill on held-out arms of a task's [uncertainty]: via-point errors "
+                        "(median, p90, worst), stops, smoothness; recorded in run.json", _transfer_args,
+                        _cmd_transfer, order=95),
     "export": Command("write a finished run's learned skill for a real UR (URScript, ur_rtde, CSV, ROS 2), checked "
                       "against the joint limits", _export_args, _cmd_export, order=100),
     "status": Command("print the live runs and workers on the bus", _status_args, _cmd_status, order=110),

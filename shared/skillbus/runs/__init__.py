@@ -1,7 +1,7 @@
 """What a run leaves and what is made of it: the run folder (run.json, curve.csv, result.npz),
 summaries of finished runs, their Rerun recordings, and the learned skill exported for a robot.
 
-Modules: ``export``, ``folder``, ``summary``, ``viz``. The names below
+Modules: ``export``, ``folder``, ``summary``, ``transfer``, ``viz``. The names below
 are their faces, loaded on first use: importing the package loads none of its modules, so a
 command pays only for what it runs."""
 
@@ -31,6 +31,7 @@ _FACE = {
     "default_run_dir": "folder",
     "export_run": "export",
     "format_summary": "summary",
+    "format_transfer": "transfer",
     "joint_trajectory_points": "export",
     "limit_violations": "export",
     "load_trajectory": "export",
@@ -41,6 +42,8 @@ _FACE = {
     "render": "export",
     "ros2_message": "export",
     "run_command": "export",
+    "transfer": "transfer",
+    "TransferReport": "transfer",
     "write_ros2_bag": "export",
 }
 

@@ -171,6 +171,12 @@ class RunFolder:
             return [(data[f"t_{i:03d}"], data[f"q_{i:03d}"]) for i in range(n)]
 
     # ------------------------------------------------------------------ writing
+    def update_meta(self, changes: dict[str, Any]) -> None:
+        """Add ``changes`` to a run's run.json (a report made after it ended), atomically."""
+        self._meta = self.read_meta()
+        self._meta.update(changes)
+        self._write_meta()
+
     def start(self, task_source: str, meta: dict[str, Any]) -> None:
         # The folder may exist already (deploy/local/up.sh puts the services' logs in
         # it), but never holds another run.
