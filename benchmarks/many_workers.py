@@ -4,7 +4,7 @@ What does one learner cost per roll-out, and how many workers can it feed?
 
 Starts a router and ``--workers`` worker processes (``skillbus worker -n N``, one roll-out
 slot pair each) on 127.0.0.1 and sends them batches of a *light* roll-out (the task of
-tests/test_soak.py: tasks/paper_5_1.toml cut to 0.05 s, 7 control steps, about 1 ms), so
+tests/bus/test_soak.py: tasks/paper_5_1.toml cut to 0.05 s, 7 control steps, about 1 ms), so
 the workers are never the bottleneck and the learner's own work shows: dispatch, encoding
 the jobs, decoding and checking the results, the trust checks. The learner is this
 process's BusEvaluator (default BusConfig: first result of each worker + 5 % checked in

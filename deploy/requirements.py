@@ -14,7 +14,7 @@ workers and the in-process reference of deploy/test-compose.sh compute with the 
 numpy, scipy and pybullet builds.
 
 Regenerate after changing the dependencies in pyproject.toml: ``make install`` (or pip
-install -e .) in the venv, then run this script; tests/test_deploy.py checks that the
+install -e .) in the venv, then run this script; tests/deploy/test_deploy.py checks that the
 file covers pyproject's dependencies within their ranges.
 """
 

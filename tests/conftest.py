@@ -19,6 +19,7 @@ from skillbus.testing.harness import free_port
 __all__ = ["ROOT", "Services", "free_port", "wait_for"]
 
 ROOT = Path(__file__).resolve().parents[1]
+TESTS = ROOT / "tests"
 
 
 def wait_for(predicate, timeout: float, what: str, interval: float = 0.05):
@@ -36,24 +37,36 @@ def wait_for(predicate, timeout: float, what: str, interval: float = 0.05):
 # order in which `make test` hands whole files to its two processes (--dist loadfile
 # --no-loadscope-reorder): longest first, so that no long file starts last and runs
 # alone at the end (xdist's default order, by number of tests, put the few long tests
-# last: 56 s of one idle core here). A file missing here counts as quick; a stale number
-# costs time, never a result.
+# last: 56 s of one idle core here). Keyed by the file's path in tests/. A file missing
+# here counts as quick; a stale number costs time, never a result; a key that names no
+# file is refused at collection.
 FILE_SECONDS = {
-    "test_distributed.py": 194, "test_overlap.py": 88, "test_viz_viewers.py": 84, "test_resume.py": 78,
-    "test_soak.py": 71, "test_roles.py": 66, "test_fuzz.py": 64, "test_wan.py": 59, "test_cartesian.py": 56,
-    "test_recorder.py": 54, "test_viz.py": 52, "test_trust.py": 43, "test_learning.py": 40,
-    "test_robustness.py": 27, "test_loop_best.py": 24, "test_access.py": 22, "test_ros2_live.py": 17,
-    "test_ready.py": 14, "test_profiles.py": 13, "test_fpenv.py": 11, "test_export.py": 11,
-    "test_ideal_reference.py": 9, "test_checker.py": 8, "test_rosbag.py": 9, "test_learners_extra.py": 8, "test_deploy.py": 7,
+    "test_distributed.py": 194, "learn/test_overlap.py": 88, "runs/test_viz_viewers.py": 84,
+    "learn/test_resume.py": 78, "bus/test_soak.py": 71, "deploy/test_roles.py": 66, "test_fuzz.py": 64,
+    "test_wan.py": 59, "task/test_cartesian.py": 56, "services/test_recorder.py": 54, "runs/test_viz.py": 52,
+    "bus/test_trust.py": 43, "learn/test_learning.py": 40, "services/test_robustness.py": 27,
+    "learn/test_loop_best.py": 24, "bus/test_access.py": 22, "demos/test_ros2_live.py": 17,
+    "bus/test_ready.py": 14, "robot/test_profiles.py": 13, "test_fpenv.py": 11, "runs/test_export.py": 11,
+    "learn/test_ideal_reference.py": 9, "services/test_checker.py": 8, "demos/test_rosbag.py": 9,
+    "learn/test_learners_extra.py": 8, "deploy/test_deploy.py": 7,
 }
 
 
+def _file_of(item) -> str:
+    """The item's file as FILE_SECONDS names it: its path in tests/."""
+    path = Path(item.path).resolve()
+    return path.relative_to(TESTS).as_posix() if path.is_relative_to(TESTS) else str(path)
+
+
 def pytest_collection_modifyitems(config, items):
+    stale = sorted(name for name in FILE_SECONDS if not (TESTS / name).is_file())
+    if stale:
+        raise pytest.UsageError(f"tests/conftest.py: FILE_SECONDS names no such file in tests/: {', '.join(stale)}")
     weight = {}
     for item in items:
-        weight.setdefault(item.path.name, FILE_SECONDS.get(item.path.name, 0))
+        weight.setdefault(_file_of(item), FILE_SECONDS.get(_file_of(item), 0))
     order = {name: i for i, name in enumerate(weight)}  # ties keep collection order
-    items.sort(key=lambda item: (-weight[item.path.name], order[item.path.name]))
+    items.sort(key=lambda item: (-weight[_file_of(item)], order[_file_of(item)]))
 
 
 class Services(harness.Services):

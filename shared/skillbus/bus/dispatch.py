@@ -8,7 +8,7 @@ into puts, checks, log lines and errors; tests drive the same machine with a fak
 acceptance (a credit under its own id, a result of this run, of the task's shapes, with
 the execution its job asked for) and every counter is the core's; the adapter keeps none.
 
-The rules, each tested in tests/test_dispatch.py:
+The rules, each tested in tests/bus/test_dispatch.py:
 
 1. **Liveliness.** A worker is alive from its liveliness token until its token goes,
    and only then: a credit alone never makes a worker (anyone may put a credit under

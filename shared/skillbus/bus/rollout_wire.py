@@ -1,5 +1,5 @@
 """A roll-out and its wire form: the one place a RolloutResult becomes a Result message
-and back (tests/test_messages.py checks the round trip bit for bit)."""
+and back (tests/bus/test_messages.py checks the round trip bit for bit)."""
 
 from __future__ import annotations
 
@@ -16,7 +16,7 @@ def to_message(r: RolloutResult, run_id: str, batch: int, index: int, attempt: i
     """The worker's answer (skillbus.bus.wire.Result, ok) carrying roll-out ``r``.
 
     The execution travels only if ``r`` kept it. The one place a RolloutResult becomes a
-    message; :func:`from_message` is its inverse (tests/test_messages.py checks the
+    message; :func:`from_message` is its inverse (tests/bus/test_messages.py checks the
     round trip bit for bit).
     """
     execution = None

@@ -194,7 +194,7 @@ def release_memory() -> None:
     A message of many megabytes reaches Python whole, but Zenoh receives it in fragments
     of its batch size (64 KiB), each below the mmap threshold, from the allocators' heaps.
     Freed, they stay in those heaps: after a flood of maximal messages a worker kept 190 to
-    270 MB, swinging with the order the heaps freed them (measured, tests/test_soak.py);
+    270 MB, swinging with the order the heaps freed them (measured, tests/bus/test_soak.py);
     with a trim after each large message, 170 MB flat. Services call this after a message
     of LARGE_MESSAGE_BYTES or more, never per ordinary job (a trim walks every heap: about
     a millisecond). Nothing happens off glibc.

@@ -258,7 +258,7 @@ class CMAES(_ReplayedLearner):
     Determinism: cma's ``randn`` option is a function drawing from ``self.rng``, and it
     raises if cma calls it outside ``ask()``; ``seed`` is NaN so cma never seeds or
     reads numpy's global generator (with these options cma 4.x draws nowhere else:
-    tests/test_learners_extra.py checks that the global state is untouched). Nothing
+    tests/learn/test_learners_extra.py checks that the global state is untouched). Nothing
     is printed or written (verbose=-9, verb_log=0, verb_disp=0).
 
     ``sigma`` is cma's current step size (in the whitened coordinates for "promp").

@@ -7,7 +7,7 @@ rest at the skill's start; the cost (Eq. 17) is computed from what was executed.
 The result depends on (task, weights) only. The one thing kept between calls is a
 per-process cache of loaded simulators (loading the URDF takes ~0.3 s); every execution
 restores the simulator to its freshly loaded state first, so the cache cannot change a
-result (tests/test_ur5.py checks this bit for bit, in one and in two processes).
+result (tests/robot/test_ur5.py checks this bit for bit, in one and in two processes).
 """
 
 from __future__ import annotations

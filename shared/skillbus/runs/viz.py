@@ -118,7 +118,7 @@ def _sinks(cfg: VizConfig, rec: rr.RecordingStream) -> None:
 # The 3D view's camera when it opens: the whole UR5 (base at the origin, Z up, up to ~0.8 m
 # high on these tasks) and its flange path in front of it (x 0..0.5, y 0.2..0.7, z 0.3..0.6 m),
 # seen from the front right and a little above so the path is not hidden behind the arm;
-# about half the view's height is the arm (tests/test_viz.py checks the framing with
+# about half the view's height is the arm (tests/runs/test_viz.py checks the framing with
 # Rerun's 55 degree field of view). In the robot's base frame (= the view's frame).
 # paper_5_2 as printed swings the arm below the floor: that part leaves the view.
 EYE = rrb.EyeControls3D(kind=rrb.Eye3DKind.Orbital, position=(0.95, -0.65, 0.8), look_target=(0.15, 0.25, 0.33),
@@ -160,7 +160,7 @@ def joint_transforms(joint, values: np.ndarray) -> tuple[np.ndarray, np.ndarray]
     """Translations (n, 3) and xyzw quaternions (n, 4) of a revolute URDF joint at ``values``.
 
     URDF: parent -> child = origin (xyz, rpy fixed-axis) then a rotation about ``axis``.
-    The same as ``UrdfJoint.compute_transform`` for each value (tests/test_viz.py), at a
+    The same as ``UrdfJoint.compute_transform`` for each value (tests/runs/test_viz.py), at a
     hundredth of the cost.
     """
     origin = Rotation.from_euler("xyz", joint.origin_rpy)

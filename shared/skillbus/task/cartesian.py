@@ -123,7 +123,7 @@ class Kinematics:
         joints = [float(x) for x in q]
         sim._reset(np.array(joints))
         # calculateJacobian's point is in the link's centre-of-mass frame; tool0 has no
-        # inertia, so that is the flange frame (tests/test_cartesian.py checks it against
+        # inertia, so that is the flange frame (tests/task/test_cartesian.py checks it against
         # finite differences).
         lin, ang = pb.calculateJacobian(sim.robot, sim.flange_index, self.offset.tolist(), joints, [0.0] * N_JOINTS,
                                         [0.0] * N_JOINTS, physicsClientId=sim._client)
