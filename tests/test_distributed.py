@@ -30,7 +30,7 @@ from skillbus_learner.run import run_id_of
 from .conftest import ROOT, wait_for
 
 TASK = ROOT / "tasks" / "paper_5_1.toml"
-pytestmark = pytest.mark.slow
+pytestmark = [pytest.mark.slow, pytest.mark.processes]
 
 
 @pytest.fixture(scope="module")

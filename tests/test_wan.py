@@ -26,7 +26,7 @@ from .conftest import ROOT, wait_for
 
 TASK = ROOT / "tasks" / "paper_5_1.toml"
 _REASON = unavailable()
-pytestmark = [pytest.mark.slow, pytest.mark.skipif(_REASON is not None, reason=f"no WAN emulation: {_REASON}")]
+pytestmark = [pytest.mark.slow, pytest.mark.root, pytest.mark.skipif(_REASON is not None, reason=f"no WAN emulation: {_REASON}")]
 
 
 @pytest.fixture
@@ -96,6 +96,7 @@ def task():
     return load_task(TASK)
 
 
+@pytest.mark.processes
 def test_far_workers_give_the_in_process_weights_and_backups_are_counted(wan, services, task, tmp_path):
     near = wan.add_host(rtt=0.0)
     far = wan.add_host(rtt=0.3)
@@ -127,6 +128,7 @@ def test_far_workers_give_the_in_process_weights_and_backups_are_counted(wan, se
     assert np.array_equal(read_run(out2)[1]["weights"], reference)
 
 
+@pytest.mark.processes
 def test_status_from_far_away_waits_for_the_answer_or_says_none_came(wan, services, tmp_path):
     far = wan.add_host(rtt=1.2)
     services.router(also_on=(far.gateway,))

@@ -17,7 +17,7 @@ from skillbus.runs.folder import read_run
 from ..conftest import ROOT, free_port
 
 TASK = ROOT / "tasks" / "paper_5_1.toml"
-pytestmark = pytest.mark.slow
+pytestmark = [pytest.mark.slow, pytest.mark.processes]
 
 
 def _router(services, config: Path, endpoint: str) -> None:

@@ -35,7 +35,7 @@ from skillbus_learner.checker import CheckerAnswer, CheckerFailure, ReferenceChe
 from ..conftest import ROOT, wait_for
 from ..test_distributed import TASK, finished_run, reference, task  # noqa: F401  (fixture)
 
-pytestmark = [pytest.mark.slow,
+pytestmark = [pytest.mark.slow, pytest.mark.processes,
               pytest.mark.skipif(not fpenv._STATE["pinned"], reason=f"not pinned here: {fpenv._STATE['reason']}")]
 
 PINNING = ("OPENBLAS_CORETYPE", "NPY_DISABLE_CPU_FEATURES", "OPENBLAS_NUM_THREADS", "SKILLBUS_NATIVE_FLOAT")

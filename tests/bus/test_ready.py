@@ -62,6 +62,7 @@ def test_ready_file_is_written_whole_replaces_a_stale_one_and_checks_its_folder(
     assert done.returncode == 2 and "the folder" in done.stderr and "does not exist" in done.stderr
 
 
+@pytest.mark.processes
 def test_router_writes_its_ready_file_once_it_listens_and_removes_it_on_exit(services, tmp_path):
     endpoint = services.router()
     router, _ = services.by_name["router"]
@@ -75,6 +76,7 @@ def test_router_writes_its_ready_file_once_it_listens_and_removes_it_on_exit(ser
     assert not (tmp_path / "router.ready").exists()
 
 
+@pytest.mark.processes
 def test_a_router_that_cannot_listen_writes_no_ready_file(services, tmp_path):
     with socket.socket() as busy:
         busy.bind(("127.0.0.1", 0))
@@ -86,6 +88,7 @@ def test_a_router_that_cannot_listen_writes_no_ready_file(services, tmp_path):
     assert not (tmp_path / "busy.ready").exists()
 
 
+@pytest.mark.processes
 def test_worker_writes_its_ready_file_only_once_it_serves(services, tmp_path):
     """Started before its router: no file while it cannot connect; the file once it serves,
     naming the worker whose token and job subscriber are on the bus."""
@@ -114,6 +117,7 @@ def test_worker_writes_its_ready_file_only_once_it_serves(services, tmp_path):
     assert not ready.exists()
 
 
+@pytest.mark.processes
 def test_worker_with_two_processes_lists_both_and_rewrites_the_file_for_a_replacement(services, tmp_path):
     endpoint = services.router()
     parent, wlog = services.worker("w", n=2)  # returns once the file is there
@@ -141,6 +145,7 @@ def test_worker_with_two_processes_lists_both_and_rewrites_the_file_for_a_replac
     assert not any(Path(f"/proc/{w['pid']}").exists() for w in again["workers"])  # stopped with their parent
 
 
+@pytest.mark.processes
 def test_recorder_writes_its_ready_file_once_it_serves_and_removes_it_on_exit(services, tmp_path):
     services.router()
     db = tmp_path / "demos.sqlite"

@@ -23,7 +23,7 @@ from ..services.test_robustness import rss_mb
 N_WORKERS = 16
 N_ROLLOUTS = 10_000
 BATCH = 200
-pytestmark = pytest.mark.slow
+pytestmark = [pytest.mark.slow, pytest.mark.processes]
 
 
 def light_task():

@@ -22,7 +22,7 @@ from skillbus_learner.run import run_id_of
 from ..conftest import wait_for
 from ..test_distributed import TASK, finished_run, reference, task, updates_done  # noqa: F401  (fixture)
 
-pytestmark = pytest.mark.slow
+pytestmark = [pytest.mark.slow, pytest.mark.processes]
 
 
 class _Attacker:

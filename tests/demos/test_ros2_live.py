@@ -359,6 +359,7 @@ CASES = {
 
 @pytest.mark.slow
 @pytest.mark.parametrize("case", CASES)
+@pytest.mark.processes
 def test_a_ros2_publisher_is_recorded_and_stored_as_published(bus, case):
     services, session = bus
     topic, wire, domain, type_hash, prefix, distro = CASES[case]
@@ -430,6 +431,7 @@ def test_a_ros2_publisher_is_recorded_and_stored_as_published(bus, case):
 
 
 @pytest.mark.slow
+@pytest.mark.processes
 def test_a_ros2_stream_without_the_ur5_joints_is_refused_and_nothing_stored(bus):
     services, session = bus
     proc, log = start_recording(services, "wrong", "--ros2", "/joint_states", "--idle-stop", "1", "--max-seconds",
@@ -454,6 +456,7 @@ def test_a_ros2_stream_without_the_ur5_joints_is_refused_and_nothing_stored(bus)
 
 
 @pytest.mark.slow
+@pytest.mark.processes
 def test_idle_stop_ends_a_skillbus_stream_too(bus):
     services, session = bus
     key = "robot/ur5/joint_states"

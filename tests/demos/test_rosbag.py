@@ -536,6 +536,7 @@ def test_cli_reports_a_piece_that_fails_its_check(bags, capsys):
 
 # ------------------------------------------------------------------ end to end
 @pytest.mark.slow
+@pytest.mark.processes
 def test_bags_import_into_the_recorder_end_to_end(services, bags, tmp_path):
     services.router()
     services.recorder(tmp_path / "demos.sqlite")

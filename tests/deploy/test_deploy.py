@@ -112,6 +112,7 @@ def test_connect_timeout_flag_reaches_the_transport():
         assert transport_from_args(args).connect_timeout == 3.0
 
 
+@pytest.mark.processes
 def test_client_waits_for_a_router_that_starts_late():
     port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
@@ -434,6 +435,7 @@ def compose_command() -> list[str] | None:
 
 
 @pytest.mark.skipif(compose_command() is None, reason="needs docker compose or docker-compose (no daemon needed)")
+@pytest.mark.docker
 def test_compose_config_is_valid(tmp_path):
     env = {**os.environ, "SKILLBUS_SECRETS": str(tmp_path)}
     for files in (["compose.yaml"], ["compose.yaml", "compose.secure.yaml"]):
@@ -584,6 +586,7 @@ def test_make_secrets_writes_one_identity_per_role(secrets_dir):
     assert again.returncode != 0 and "already holds" in again.stderr
 
 
+@pytest.mark.processes
 def test_secure_router_of_compose_admits_the_identities_over_tls_only(secrets_dir, monkeypatch):
     """The router and worker commands of compose.secure.yaml, run here in the layout of
     the containers: the password file and keys where they are mounted."""
@@ -728,6 +731,7 @@ def docker_daemon() -> bool:
 @pytest.mark.skipif(os.environ.get("SKILLBUS_TEST_DOCKER") != "1" or not docker_daemon(),
                     reason="needs a Docker daemon and SKILLBUS_TEST_DOCKER=1: deploy/test-compose.sh builds the "
                            "images and runs compose (minutes)")
+@pytest.mark.docker
 def test_compose_end_to_end():
     proc = subprocess.run([str(DEPLOY / "test-compose.sh")], capture_output=True, text=True, timeout=1800)
     assert proc.returncode == 0, proc.stdout[-4000:] + proc.stderr[-4000:]

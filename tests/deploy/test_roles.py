@@ -422,6 +422,7 @@ ACTIONS: dict[str, tuple[Callable[[Bus], set[str]], set[str]]] = {
 
 
 @pytest.mark.parametrize("action", list(ACTIONS))
+@pytest.mark.processes
 def test_only_the_allowed_identities_can(bus, action):
     probe, allowed = ACTIONS[action]
     took_effect = probe(bus)
@@ -429,6 +430,7 @@ def test_only_the_allowed_identities_can(bus, action):
                                     f"{sorted(took_effect) or 'nobody'}")
 
 
+@pytest.mark.processes
 def test_without_valid_credentials_a_session_cannot_connect(roles, tmp_path):
     auth, endpoint, configs = roles
     if auth == "password":
@@ -462,6 +464,7 @@ def test_the_shipped_files_agree():
         assert json.loads(client.get_json("transport/auth/usrpwd/user")) == who
 
 
+@pytest.mark.processes
 def test_a_whole_run_with_every_service_in_its_role(services, tmp_path):
     from skillbus.learn.loop import learn, task_demos
 
@@ -493,6 +496,7 @@ def test_a_whole_run_with_every_service_in_its_role(services, tmp_path):
     assert np.array_equal(arrays["weights"], in_process.weights)
 
 
+@pytest.mark.processes
 def test_a_run_checked_by_a_remote_checker_in_its_role(services, tmp_path):
     """`skillbus checker` as the checker identity and `learn --checker` as the learner's:
     the rules of router-acl.json5 carry the checks, references and class announcements."""

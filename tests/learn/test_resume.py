@@ -27,7 +27,7 @@ def _rows(out) -> int:
         return 0
 
 
-@pytest.mark.parametrize("distributed", [False, True])
+@pytest.mark.parametrize("distributed", [False, pytest.param(True, marks=pytest.mark.processes)])
 def test_killed_learner_resumes_bit_identical(services, tmp_path, distributed):
     task = load_task(TASK)
     reference = learn(task, "bayes-pi2", 2, demos=task_demos(task), max_updates=10).weights

@@ -41,7 +41,7 @@ from skillbus.runs.viz import GRPC_PORT, WEB_PORT
 from ..conftest import ROOT, free_port, wait_for
 
 TASK = ROOT / "tasks" / "paper_5_1.toml"
-pytestmark = pytest.mark.slow
+pytestmark = [pytest.mark.slow, pytest.mark.viewer]
 
 CHROMIUM = next((p for p in map(shutil.which, ("chromium", "chromium-browser", "google-chrome")) if p), None)
 XVFB = shutil.which("Xvfb")

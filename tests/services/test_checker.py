@@ -41,6 +41,7 @@ def _weights(task, scale: float, seed: int) -> np.ndarray:
     return mean + scale * np.random.default_rng(seed).standard_normal(task.n_weights)
 
 
+@pytest.mark.processes
 def test_references_are_the_learners_own_rollouts_bit_for_bit(task):
     inbox: queue.Queue = queue.Queue()
     checker = ReferenceChecker(task, inbox)
@@ -64,6 +65,7 @@ def test_references_are_the_learners_own_rollouts_bit_for_bit(task):
     assert not checker.alive
 
 
+@pytest.mark.processes
 def test_a_dead_checker_fails_every_check_instead_of_leaving_it_unanswered(task):
     inbox: queue.Queue = queue.Queue()
     checker = ReferenceChecker(task, inbox)
@@ -88,6 +90,7 @@ def test_nothing_is_started_until_a_check_is_needed(task):
     assert checker._process is None
 
 
+@pytest.mark.processes
 def test_each_evaluator_keys_its_spot_checks_with_a_secret_and_stops_its_checker(services, task):
     """Which results are spot-checked must not follow from the run id (every job carries
     it): two evaluators of one run draw different keys. And an evaluator's checker process
@@ -123,6 +126,7 @@ def test_each_evaluator_keys_its_spot_checks_with_a_secret_and_stops_its_checker
     ("[skill\nnot toml", "the learner's checker: task 000000000000"),  # refused: the parse error, named
     (None, "exit code 1"),  # crashed before it was ready
 ])
+@pytest.mark.processes
 def test_a_checker_that_cannot_start_says_so_at_once(task, source, says):
     """A child that cannot start (a task source it cannot parse, or a crash) makes
     wait_ready return False without waiting out its timeout, and every check fail."""

@@ -85,6 +85,7 @@ def count(db: Path) -> int:
         return c.execute("SELECT COUNT(*) FROM demos").fetchone()[0]
 
 
+@pytest.mark.processes
 def test_every_source_end_to_end(bus, tmp_path):
     services, db, session, _, _ = bus
     t, q = write_rtde(tmp_path / "rtde_comma.csv", ",")
@@ -136,6 +137,7 @@ def test_every_source_end_to_end(bus, tmp_path):
     assert missing.returncode == 2 and "no demonstration with id 999" in missing.stderr
 
 
+@pytest.mark.processes
 def test_simulated_demos_give_the_learner_the_in_process_promp(bus, tmp_path):
     services, db, session, _, _ = bus
     done = demos_cli(services, "simulate", "--task", str(TASK))
@@ -156,6 +158,7 @@ def test_simulated_demos_give_the_learner_the_in_process_promp(bus, tmp_path):
         assert np.array_equal(r["promp_mean"], in_process.mean)
 
 
+@pytest.mark.processes
 def test_learner_refuses_recorded_demos_that_do_not_fit_the_task_unless_accepted(bus, tmp_path):
     services, db, session, _, _ = bus
     # Demos of the same skill recorded from another start: shoulder_lift 0.3 rad away.
@@ -178,6 +181,7 @@ def test_learner_refuses_recorded_demos_that_do_not_fit_the_task_unless_accepted
     assert "warning: demo 0" in accepted.stderr
 
 
+@pytest.mark.processes
 def test_live_stream_is_recorded_with_gaps_and_disorder_reported(bus, tmp_path):
     services, db, session, _, _ = bus
     key = "robot/ur5/joint_states"
@@ -252,6 +256,7 @@ def _bad_files(tmp_path: Path) -> dict[str, tuple[Path, str]]:
     return cases
 
 
+@pytest.mark.processes
 def test_bad_inputs_are_refused_and_nothing_is_stored(bus, tmp_path):
     services, db, session, _, _ = bus
     assert demos_cli(services, "simulate", "--task", str(TASK), "-n", "2").returncode == 0
@@ -285,6 +290,7 @@ def test_bad_inputs_are_refused_and_nothing_is_stored(bus, tmp_path):
         assert store.integrity_check() == "ok"
 
 
+@pytest.mark.processes
 def test_kill_9_mid_import_leaves_no_partial_demo(services, tmp_path):
     services.router()
     db = tmp_path / "demos.sqlite"
@@ -323,6 +329,7 @@ def _try(fn, *args):
         return exc
 
 
+@pytest.mark.processes
 def test_two_imports_at_the_same_time_both_land(bus, tmp_path):
     services, db, session, _, _ = bus
     t, q = smooth()
@@ -360,6 +367,7 @@ def test_a_demo_stored_before_is_refused_unless_duplicates_are_allowed(tmp_path)
         assert store.count() == 3 and store.integrity_check() == "ok"
 
 
+@pytest.mark.processes
 def test_import_warnings_name_the_file_once_and_its_lines(bus, tmp_path):
     services, db, _, _, _ = bus
     path = tmp_path / "rep.csv"

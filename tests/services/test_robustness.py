@@ -22,7 +22,7 @@ from ..conftest import ROOT, wait_for
 
 TASK = ROOT / "tasks" / "paper_5_1.toml"
 N_MESSAGES = 10_000
-pytestmark = pytest.mark.slow
+pytestmark = [pytest.mark.slow, pytest.mark.processes]
 
 
 def rss_mb(pid: int) -> float:

@@ -224,6 +224,7 @@ def _rows(out) -> int:
 
 
 @pytest.mark.slow
+@pytest.mark.processes
 def test_cartesian_task_on_the_bus_killed_and_resumed_is_bit_identical(services, tmp_path):
     task = load_task(CARTESIAN_TASK)
     demos = task_demos(task)
