@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import ast
 import subprocess
 import sys
 
@@ -12,12 +13,17 @@ from skillbus.cli import build_parser, commands
 HEAVY = ("pybullet", "rerun", "zenoh", "sqlite3", "scipy", "rosbags")
 
 
-def _loaded(*argv: str) -> set[str]:
-    """The heavy top-level modules `skillbus <argv>` has imported by the time it exits."""
-    code = ("import sys\nfrom skillbus.cli import main\ntry:\n    main(sys.argv[1:])\nexcept SystemExit:\n    pass\n"
-            f"print(sorted({{m.split('.')[0] for m in sys.modules}} & set({HEAVY!r})))")
+def _run(*argv: str) -> tuple[int, str, set[str]]:
+    """`skillbus <argv>` in a fresh interpreter: its exit code, what it printed, and the heavy
+    top-level modules it had imported by the time it exited."""
+    code = ("import sys\nfrom skillbus.cli import main\ntry:\n    code = main(sys.argv[1:])\n"
+            "except SystemExit as exc:\n    code = exc.code\n"
+            f"print(repr((code, sorted({{m.split('.')[0] for m in sys.modules}} & set({HEAVY!r})))))")
     done = subprocess.run([sys.executable, "-c", code, *argv], capture_output=True, text=True, timeout=120)
-    return set(eval(done.stdout.strip().splitlines()[-1]))  # noqa: S307 - our own printed list
+    assert done.returncode == 0, done.stderr
+    *printed, last = done.stdout.strip().splitlines()
+    exit_code, loaded = ast.literal_eval(last)
+    return exit_code, "\n".join(printed), set(loaded)
 
 
 @pytest.mark.parametrize("argv, allowed", [
@@ -28,7 +34,9 @@ def _loaded(*argv: str) -> set[str]:
     (("status", "--help"), {"zenoh"}),
 ])
 def test_a_command_loads_only_what_it_needs(argv, allowed):
-    loaded = _loaded(*argv)
+    code, printed, loaded = _run(*argv)
+    usage = " ".join(["usage: skillbus", *argv[:-1]]) + " "
+    assert code == 0 and printed.startswith(usage), f"`skillbus {' '.join(argv)}` exited {code}:\n{printed}"
     assert loaded <= allowed, f"`skillbus {' '.join(argv)}` imported {sorted(loaded - allowed)}"
 
 

@@ -755,7 +755,7 @@ def test_session_settings_are_the_services():
         checked.add(key)
     assert checked == {"mode", "connect/endpoints", "scouting/multicast/enabled", "transport/link/rx/max_message_size"}
     assert json.loads(row(rows, "`transport/link/rx/max_message_size`")[1].strip("`")) == BUS_MAX_MESSAGE_BYTES
-    assert BUS_MAX_MESSAGE_BYTES == 17 * 1024 * 1024 > messages.LIMITS.max_message_bytes == 16 * 1024 * 1024
+    assert BUS_MAX_MESSAGE_BYTES > messages.LIMITS.max_message_bytes  # the largest message fits, with its framing
     timed = zenoh_config(TransportConfig(connect_timeout=2.5))
     assert json.loads(timed.get_json("connect/timeout_ms")) == 2500
     assert json.loads(timed.get_json("connect/exit_on_failure")) is True

@@ -16,7 +16,6 @@ import numpy as np
 import pytest
 
 from skillbus.demos.files import (
-    FORMATS,
     CheckedDemo,
     DemoError,
     DemoLimits,
@@ -330,7 +329,6 @@ def test_explicit_fmt_overrides_the_extension(tmp_path):
     assert read_demo_file(rtde, fmt="ur_rtde").fmt == "ur_rtde"
     with pytest.raises(DemoError, match=r"has no time column"):
         read_demo_file(rtde, fmt="csv")
-    assert FORMATS == ("auto", "ur_rtde", "csv", "json", "npz")
     with pytest.raises(DemoError, match=r"fmt='xlsx', expected one of auto, ur_rtde, csv, json, npz"):
         read_demo_file(path, fmt="xlsx")
     with pytest.raises(DemoError, match=r"units='radians', expected 'rad', 'deg' or None"):

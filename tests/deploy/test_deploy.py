@@ -24,7 +24,9 @@ import time
 import tomllib
 from pathlib import Path
 
+import kubernetes_validate
 import pytest
+import ruamel.yaml
 import zenoh
 
 from skillbus.bus.transport import TransportConfig, add_transport_args, open_session, transport_from_args, zenoh_config
@@ -40,8 +42,8 @@ CLIENT_IDENTITY = {"worker": "worker", "learner": "learner", "recorder": "record
 
 
 def yaml_loader():
-    ruamel = pytest.importorskip("ruamel.yaml", reason="ruamel.yaml (installed with rosbags) parses the YAML")
-    return ruamel.YAML(typ="safe")
+    """ruamel.yaml comes with rosbags, a dependency of skillbus (so it is in the images too)."""
+    return ruamel.yaml.YAML(typ="safe")
 
 
 def load_yaml(path: Path):
@@ -555,8 +557,6 @@ def test_compose_sh_build_takes_one_base_image_variable(tmp_path):
 
 @pytest.fixture(scope="module")
 def secrets_dir(tmp_path_factory):
-    if shutil.which("openssl") is None:
-        pytest.skip("deploy/make-secrets.sh needs openssl")
     workdir = tmp_path_factory.mktemp("skillbus")  # laid out like /skillbus in the images
     subprocess.run([str(DEPLOY / "make-secrets.sh"), str(workdir / "deploy" / "secrets")], check=True,
                    capture_output=True)
@@ -706,12 +706,10 @@ def test_k8s_manifests_fit_together():
 
 
 def test_k8s_manifests_validate_against_the_kubernetes_schemas():
-    kv = pytest.importorskip("kubernetes_validate",
-                             reason="pip install kubernetes-validate (schemas shipped, offline) for this check")
     for file, doc in k8s_objects():
         if "generateName" in doc["metadata"]:  # the validator wants a name
             doc = {**doc, "metadata": {**doc["metadata"], "name": doc["metadata"]["generateName"] + "x"}}
-        kv.validate(doc, kv.latest_version(), strict=True)
+        kubernetes_validate.validate(doc, kubernetes_validate.latest_version(), strict=True)
 
 
 # ---------------------------------------------------------------- scripts, and the real thing

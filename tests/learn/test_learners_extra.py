@@ -73,8 +73,12 @@ def step(learner: Learner) -> tuple[np.ndarray, np.ndarray]:
 
 
 # ------------------------------------------------------------------------- contract
-def test_algorithms_lists_the_new_learners_in_order():
-    assert ALGORITHMS == ("bayes-pi2", "pi2", "conditioning", "ilc", "cma-es", "pibb")
+def test_every_algorithm_named_builds_its_learner_and_an_unknown_name_lists_them_in_order():
+    for algorithm in ALGORITHMS:
+        assert make_learner(algorithm, PROMP, VIA, T, LearnerParams(), np.random.default_rng(0)).name == algorithm
+    with pytest.raises(ValueError, match="unknown algorithm 'pi3', expected one of "
+                                         "bayes-pi2, pi2, conditioning, ilc, cma-es, pibb$"):
+        make_learner("pi3", PROMP, VIA, T, LearnerParams(), np.random.default_rng(0))
 
 
 @pytest.mark.parametrize("algorithm", NEW)

@@ -8,7 +8,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from skillbus.task.spec import SCHEMA_VERSION, Task, TaskError, load_task, parse_served_task, parse_task
+from skillbus.task.params import LearnerParams
+from skillbus.task.spec import SCHEMA_VERSION, PrompSpec, Task, TaskError, load_task, parse_served_task, parse_task
 
 TASKS = Path(__file__).resolve().parents[2] / "tasks"
 TEXT_5_1 = (TASKS / "paper_5_1.toml").read_text()
@@ -113,8 +114,8 @@ def test_to_dict_has_the_file_layout():
 def test_defaults_fill_missing_optional_sections():
     text = drop_section(drop_section(TEXT_5_1, "[learner]"), "[promp]")
     task = parse_task(text)
-    assert task.learner.n_rollouts == 10
-    assert task.promp.n_basis == 31
+    assert task.learner == LearnerParams() and task.promp == PrompSpec()
+    assert task.digest() == parse_task(TEXT_5_1).digest()  # the paper's sections hold the defaults: the same task
 
 
 def test_missing_file_raises_task_error_naming_the_path(tmp_path):
