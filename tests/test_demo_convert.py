@@ -15,14 +15,19 @@ import msgpack
 import numpy as np
 import pytest
 
+import skillbus.demos as demo_room
 from skillbus.bus import wire as messages
 from skillbus.bus.demo_wire import demo_from_raw, item_from_raw, item_from_stored, raw_from_demo, raw_from_item
 from skillbus.bus.wire import DemoItem, DemoReply, DemoUpload, MessageError, decode, encode, pack_array
-from skillbus.demos import files as demo_io
 from skillbus.demos import formats as demos
-from skillbus.demos.files import DemoError, RawDemo, check_demo, line_runs, read_demo_file, write_demo_file
+from skillbus.demos import raw as demo_raw
+from skillbus.demos import read as demo_read
+from skillbus.demos.check import check_demo
 from skillbus.demos.formats import Demonstration
+from skillbus.demos.raw import DemoError, RawDemo, line_runs
+from skillbus.demos.read import read_demo_file
 from skillbus.demos.store import DemoStore
+from skillbus.demos.write import write_demo_file
 from skillbus.robot.model import JOINT_NAMES, N_JOINTS
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -281,7 +286,8 @@ def test_n_samples_and_duration_on_the_wire_are_checked():
 
 # ----------------------------------------------------------------- boundaries
 def test_units_and_formats_are_defined_once():
-    assert demo_io.UNITS is demos.UNITS and demo_io.RAW_FORMATS is demos.RAW_FORMATS
+    assert demo_room.UNITS is demos.UNITS and demo_room.RAW_FORMATS is demos.RAW_FORMATS
+    assert demo_raw.UNITS is demos.UNITS and demo_raw.RAW_FORMATS is demos.RAW_FORMATS and demo_read.UNITS is demos.UNITS
     assert messages._UNITS is demos.UNITS and messages._DEMO_FORMATS is demos.RAW_FORMATS
 
 

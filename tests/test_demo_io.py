@@ -1,4 +1,4 @@
-"""Reading, checking and writing demonstration files (skillbus.demos.files).
+"""Reading, checking and writing demonstration files (skillbus.demos.read, check, write, compare).
 
 Every file is written into tmp_path the way its recorder writes it: ur_rtde's
 startFileRecording (comma separated, fixed 6 decimals), the UR RTDE client's
@@ -15,19 +15,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from skillbus.demos.files import (
-    FORMATS,
-    CheckedDemo,
-    DemoError,
-    DemoLimits,
-    RawDemo,
-    check_demo,
-    compare_to_skill,
-    read_demo_file,
-    to_radians,
-    write_demo_file,
-)
+from skillbus.demos.check import CheckedDemo, DemoLimits, check_demo
+from skillbus.demos.compare import compare_to_skill
 from skillbus.demos.formats import Demonstration
+from skillbus.demos.raw import DemoError, RawDemo, to_radians
+from skillbus.demos.read import FORMATS, read_demo_file
+from skillbus.demos.write import write_demo_file
 from skillbus.robot.sim import JOINT_NAMES
 
 START = np.array([0.2, -1.8, 1.6, -1.4, -0.6, -0.3])

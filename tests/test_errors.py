@@ -34,7 +34,7 @@ ERRORS = [
     ("skillbus.task.cartesian", "CartesianError", ValueError),
     ("skillbus.runs.export", "ExportError", ValueError),
     ("skillbus.runs.folder", "RunFolderError", ValueError),
-    ("skillbus.demos.files", "DemoError", ValueError),
+    ("skillbus.demos.raw", "DemoError", ValueError),
     ("skillbus.demos.fit", "DemoFitError", ValueError),
     ("skillbus.demos.rosbag", "JointNamesError", ValueError),
     ("skillbus.demos.store", "StoreError", RuntimeError),

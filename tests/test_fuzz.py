@@ -4,7 +4,7 @@ Each decoder has one documented error type, and that is all it may raise:
 
 * ``skillbus.bus.wire.decode(data, expected)``: a message, or :class:`MessageError`;
 * ``skillbus.task.spec.parse_task(text, origin)``: a Task, or :class:`TaskError`;
-* ``skillbus.demos.files.read_demo_file(path, units, fmt)`` then ``check_demo(raw)``: a
+* ``skillbus.demos.read.read_demo_file(path, units, fmt)`` then ``check_demo(raw)``: a
   RawDemo / CheckedDemo, or :class:`DemoError`.
 
 Any other exception, a call that does not return within ``HANG_SECONDS`` (a watchdog,
@@ -55,7 +55,10 @@ from hypothesis.extra import numpy as hnp
 
 from skillbus.bus import wire as M
 from skillbus.bus.wire import MessageError
-from skillbus.demos.files import DemoError, RawDemo, check_demo, read_demo_file, write_demo_file
+from skillbus.demos.check import check_demo
+from skillbus.demos.raw import DemoError, RawDemo
+from skillbus.demos.read import read_demo_file
+from skillbus.demos.write import write_demo_file
 from skillbus.robot.model import JOINT_NAMES, joint_limits
 from skillbus.task.spec import Task, TaskError, parse_task
 

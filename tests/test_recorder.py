@@ -17,8 +17,10 @@ import pytest
 from skillbus.bus.recorder_client import RecorderClient, RecorderError, fetch_skill_demos
 from skillbus.bus.transport import TransportConfig, keys, open_session, put
 from skillbus.bus.wire import DemoItem, DemoReply, DemoUpload, JointState, StreamStop, decode, encode
-from skillbus.demos.files import RawDemo, read_demo_file, write_demo_file
+from skillbus.demos.raw import RawDemo
+from skillbus.demos.read import read_demo_file
 from skillbus.demos.store import DemoStore
+from skillbus.demos.write import write_demo_file
 from skillbus.learn.loop import imitate, task_demos
 from skillbus.task.spec import load_task
 from skillbus.testing.harness import wait_for_subscriber

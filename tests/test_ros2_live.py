@@ -32,7 +32,8 @@ from rosbags.typesys import Stores, get_typestore
 from skillbus.bus.transport import TransportConfig, open_session, put
 from skillbus.bus.wire import JointState, encode
 from skillbus.cli import main as skillbus_main
-from skillbus.demos.files import DemoError, check_demo
+from skillbus.demos.check import check_demo
+from skillbus.demos.raw import DemoError
 from skillbus.demos.ros2 import (
     FMT,
     HUMBLE_TYPE_HASH,

@@ -24,7 +24,8 @@ from rosbags.typesys import Stores, get_typestore
 from skillbus.bus.recorder_client import RecorderClient
 from skillbus.bus.transport import TransportConfig, open_session
 from skillbus.cli import main as skillbus_main
-from skillbus.demos.files import DemoError, check_demo
+from skillbus.demos.check import check_demo
+from skillbus.demos.raw import DemoError
 from skillbus.demos.rosbag import (
     DEFAULT_REST_DURATION,
     DEFAULT_REST_SPEED,

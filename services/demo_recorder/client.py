@@ -55,18 +55,10 @@ from skillbus.bus.wire import (
     StreamStop,
     decode,
 )
-from skillbus.demos.files import (
-    FORMATS,
-    UNITS,
-    WRITE_FORMATS,
-    DemoError,
-    RawDemo,
-    check_demo,
-    read_demo_file,
-    to_radians,
-    write_demo_file,
-)
-from skillbus.demos.formats import simulate_demos
+from skillbus.demos.check import check_demo
+from skillbus.demos.formats import UNITS, simulate_demos
+from skillbus.demos.raw import DemoError, RawDemo, to_radians
+from skillbus.demos.read import FORMATS, read_demo_file
 from skillbus.demos.ros2 import STAMPS as LIVE_STAMPS
 from skillbus.demos.ros2 import WIRES, normalize_topic, record_ros2
 from skillbus.demos.rosbag import (
@@ -79,6 +71,7 @@ from skillbus.demos.rosbag import (
     parse_range,
     read_bag_demos,
 )
+from skillbus.demos.write import WRITE_FORMATS, write_demo_file
 from skillbus.robot.model import N_JOINTS
 from skillbus.task.spec import load_task
 

@@ -4,7 +4,7 @@
     skillbus recorder --db /srv/skillbus/demos.sqlite --connect tcp/10.0.0.5:7447
 
 It answers queries on skillbus/demos/{add,list,get,delete} and stores the uploads put on
-skillbus/demos/ingest. Every upload is validated (skillbus.demos.files.check_demo) before
+skillbus/demos/ingest. Every upload is validated (skillbus.demos.check.check_demo) before
 anything is stored, and stored in one transaction: all of its demonstrations or none.
 SQLite is used from the service's main thread only; Zenoh's threads only enqueue.
 """
@@ -30,7 +30,9 @@ from skillbus.bus.transport import (
     transport_from_args,
 )
 from skillbus.bus.wire import DemoQuery, DemoReply, DemoUpload, MessageError, decode, encode
-from skillbus.demos.files import DemoError, check_demo, compare_to_skill
+from skillbus.demos.check import check_demo
+from skillbus.demos.compare import compare_to_skill
+from skillbus.demos.raw import DemoError
 from skillbus.demos.store import DemoStore, StoreError
 
 __all__ = ["RecorderConfig", "add_arguments", "config_from_args", "run"]

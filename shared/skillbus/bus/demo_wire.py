@@ -2,7 +2,7 @@
 
 The shapes
 ----------
-:class:`~skillbus.demos.files.RawDemo`
+:class:`~skillbus.demos.raw.RawDemo`
     As recorded: time stamps and joint positions in the recording's units, ``fmt``,
     ``meta`` (the text readers' ``lines``: one file line per sample).
 :class:`~skillbus.demos.store.StoredDemo`
@@ -30,7 +30,7 @@ The conversions
     Demonstration -> RawDemo: ``skillbus demos simulate``.
 
 Validating a recording and converting it for learning is
-:func:`skillbus.demos.files.check_demo` (its ``.demo``); this module does not judge samples.
+:func:`skillbus.demos.check.check_demo` (its ``.demo``); this module does not judge samples.
 """
 
 from __future__ import annotations
@@ -41,8 +41,8 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from skillbus.bus.wire import DemoItem
-from skillbus.demos.files import DemoError, RawDemo, line_runs, lines_from_runs, to_radians
 from skillbus.demos.formats import Demonstration
+from skillbus.demos.raw import DemoError, RawDemo, line_runs, lines_from_runs, to_radians
 
 if TYPE_CHECKING:  # the store (SQLite) is not needed to convert its rows
     from skillbus.demos.store import StoredDemo
@@ -59,7 +59,7 @@ def item_from_raw(raw: RawDemo) -> DemoItem:
     """The wire item of a recording (an upload): ``id`` 0, no skill, created or warnings.
 
     ``meta["lines"]`` (one file line per sample) travels as ``line_runs``
-    (``[[first, count], ...]``, skillbus.demos.files.line_runs), so that the recorder's
+    (``[[first, count], ...]``, skillbus.demos.raw.line_runs), so that the recorder's
     warnings name file lines; the other meta entries as they are (JSON, ``str()`` for
     what JSON cannot hold). ``n_samples`` and ``duration`` are those of ``raw.t``.
     """
@@ -115,7 +115,7 @@ def item_from_stored(stored: StoredDemo) -> DemoItem:
 
 
 def demo_from_raw(raw: RawDemo) -> Demonstration:
-    """A recording in radians (skillbus.demos.files.to_radians) with time from its first sample.
+    """A recording in radians (skillbus.demos.raw.to_radians) with time from its first sample.
 
     Unchecked, and nothing dropped: for demos that passed check_demo when they were
     stored. A new recording is converted by check_demo (``check_demo(raw).demo``), which

@@ -9,8 +9,9 @@ from typing import Sequence
 from skillbus.bus.demo_wire import item_from_raw, raw_from_item
 from skillbus.bus.transport import keys
 from skillbus.bus.wire import DemoItem, DemoQuery, DemoReply, DemoUpload, MessageError, decode, encode
-from skillbus.demos.files import RawDemo, check_demo
+from skillbus.demos.check import check_demo
 from skillbus.demos.formats import Demonstration
+from skillbus.demos.raw import RawDemo
 from skillbus.errors import SkillbusError
 
 __all__ = ["RecorderClient", "RecorderError", "fetch_skill_demos"]

@@ -1,9 +1,9 @@
 """Demonstrations: their formats and units, files in and out, checks and fits against a task, the SQLite store,
 ROS bags and live ROS 2.
 
-Modules: ``files``, ``fit``, ``formats``, ``ros2``, ``rosbag``, ``store``. The names below
-are their faces, loaded on first use: importing the package loads none of its modules, so a
-command pays only for what it runs."""
+Modules: ``check``, ``compare``, ``fit``, ``formats``, ``raw``, ``read``, ``ros2``, ``rosbag``, ``store``,
+``write``. The names below are their faces, loaded on first use: importing the package loads
+none of its modules, so a command pays only for what it runs."""
 
 from __future__ import annotations
 
@@ -15,7 +15,7 @@ _FACE = {
     "ACCEPT_FLAG": "fit",
     "ATTACHMENT_BYTES": "ros2",
     "Attachment": "ros2",
-    "CheckedDemo": "files",
+    "CheckedDemo": "check",
     "DEFAULT_DURATION_REL_TOL": "fit",
     "DEFAULT_GOAL_TOL": "fit",
     "DEFAULT_REST_DURATION": "rosbag",
@@ -23,14 +23,14 @@ _FACE = {
     "DEFAULT_START_TOL": "fit",
     "DEFAULT_TOPIC": "rosbag",
     "DEMO_RATE": "formats",
-    "DemoError": "files",
+    "DemoError": "raw",
     "DemoFitError": "fit",
     "DemoFitReport": "fit",
-    "DemoLimits": "files",
+    "DemoLimits": "check",
     "DemoStore": "store",
     "Demonstration": "formats",
     "FMT": "ros2",
-    "FORMATS": "files",
+    "FORMATS": "read",
     "FitProblem": "fit",
     "GID_BYTES": "ros2",
     "HUMBLE_TYPE_HASH": "ros2",
@@ -40,9 +40,9 @@ _FACE = {
     "JointNamesError": "rosbag",
     "JointStates": "rosbag",
     "MIN_DEMOS": "fit",
-    "RAW_FORMATS": "files",
+    "RAW_FORMATS": "formats",
     "RECOMMENDED_DEMOS": "fit",
-    "RawDemo": "files",
+    "RawDemo": "raw",
     "Ros2JointStream": "ros2",
     "SCHEMA_VERSION": "store",
     "SPEED_WINDOW": "rosbag",
@@ -50,12 +50,12 @@ _FACE = {
     "STAMPS": "ros2",
     "StoreError": "store",
     "StoredDemo": "store",
-    "UNITS": "files",
+    "UNITS": "formats",
     "WIRES": "ros2",
-    "WRITE_FORMATS": "files",
-    "check_demo": "files",
+    "WRITE_FORMATS": "write",
+    "check_demo": "check",
     "check_demos_fit": "fit",
-    "compare_to_skill": "files",
+    "compare_to_skill": "compare",
     "cut_demos": "rosbag",
     "dds_type_name": "ros2",
     "decode_joint_state_cdr": "rosbag",
@@ -65,21 +65,21 @@ _FACE = {
     "joint_columns": "rosbag",
     "joint_row": "rosbag",
     "joint_speeds": "rosbag",
-    "line_runs": "files",
-    "lines_from_runs": "files",
+    "line_runs": "raw",
+    "lines_from_runs": "raw",
     "normalize_topic": "ros2",
     "parse_range": "rosbag",
     "read_bag_demos": "rosbag",
-    "read_demo_file": "files",
+    "read_demo_file": "read",
     "read_joint_states": "rosbag",
     "record_ros2": "ros2",
     "require_demos_fit": "fit",
     "rest_pieces": "rosbag",
     "simulate_demos": "formats",
     "subscription_key": "ros2",
-    "to_radians": "files",
+    "to_radians": "raw",
     "topic_key": "ros2",
-    "write_demo_file": "files",
+    "write_demo_file": "write",
 }
 
 __all__ = sorted(_FACE)

@@ -72,7 +72,7 @@ from typing import Callable, Sequence
 
 import numpy as np
 
-from skillbus.demos.files import DemoError, RawDemo
+from skillbus.demos.raw import DemoError, RawDemo
 from skillbus.demos.rosbag import (
     DEFAULT_TOPIC,
     JOINT_STATE,

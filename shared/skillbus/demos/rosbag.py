@@ -4,9 +4,9 @@ A UR5 driven through ROS (ur_robot_driver, or any bridge that publishes joint st
 is usually recorded with ``ros2 bag record`` or ``rosbag record``, often one bag for a
 whole teaching session. :func:`read_joint_states` reads one JointState topic of such a
 bag through the pure-Python ``rosbags`` library; :func:`cut_demos` (or both at once,
-:func:`read_bag_demos`) cuts it into one :class:`~skillbus.demos.files.RawDemo` per
+:func:`read_bag_demos`) cuts it into one :class:`~skillbus.demos.raw.RawDemo` per
 demonstration, by explicit time ranges or at the rests between motions. Each piece then
-goes through :func:`skillbus.demos.files.check_demo` like every other format: nothing here
+goes through :func:`skillbus.demos.check.check_demo` like every other format: nothing here
 judges a demonstration, it only finds them.
 
 Bags
@@ -63,7 +63,7 @@ from typing import TYPE_CHECKING, Any, Callable, Sequence
 
 import numpy as np
 
-from skillbus.demos.files import DemoError, RawDemo
+from skillbus.demos.raw import DemoError, RawDemo
 from skillbus.errors import SkillbusError, UsageError
 from skillbus.robot.model import JOINT_NAMES
 
@@ -619,7 +619,7 @@ def read_bag_demos(path: str | os.PathLike, topic: str = DEFAULT_TOPIC, stamps: 
                    rest_duration: float = DEFAULT_REST_DURATION) -> list[RawDemo]:
     """The demonstrations of one JointState topic of a bag: :func:`read_joint_states`, then :func:`cut_demos`.
 
-    Every RawDemo still has to pass :func:`skillbus.demos.files.check_demo`.
+    Every RawDemo still has to pass :func:`skillbus.demos.check.check_demo`.
     """
     if stamps not in STAMPS:
         raise ValueError(f"stamps is {stamps!r}, expected 'header' or 'bag'")

@@ -25,7 +25,7 @@ from typing import Sequence
 
 import numpy as np
 
-from skillbus.demos.files import RawDemo
+from skillbus.demos.raw import RawDemo
 from skillbus.errors import SkillbusError
 from skillbus.robot.model import N_JOINTS
 
