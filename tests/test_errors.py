@@ -32,7 +32,7 @@ ERRORS = [
     ("skillbus.bus.wire", "MessageError", ValueError),
     ("skillbus.task.spec", "TaskError", ValueError),
     ("skillbus.task.cartesian", "CartesianError", ValueError),
-    ("skillbus.runs.export", "ExportError", ValueError),
+    ("skillbus.runs.export.options", "ExportError", ValueError),
     ("skillbus.runs.folder", "RunFolderError", ValueError),
     ("skillbus.demos.raw", "DemoError", ValueError),
     ("skillbus.demos.fit", "DemoFitError", ValueError),

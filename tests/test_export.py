@@ -28,7 +28,12 @@ import pytest
 
 from skillbus.cli import build_parser, main
 from skillbus.robot.model import JOINT_NAMES
-from skillbus.runs import export
+from skillbus.runs.export.command import render
+from skillbus.runs.export.limits import check_trajectory, limit_violations
+from skillbus.runs.export.options import FORMATS, ExportError, ExportOptions
+from skillbus.runs.export.render_ros2 import BAG_TIME_NS, joint_trajectory_points, ros2_message
+from skillbus.runs.export.render_ur_rtde import DATA_BEGIN, DATA_END, fill_program, program_text
+from skillbus.runs.export.skill import load_trajectory
 from skillbus.runs.folder import read_run
 from skillbus.task.spec import load_task
 
@@ -240,6 +245,36 @@ def test_ur_rtde_script_checks_its_trajectory_itself(run_dir, tmp_path):
     assert "servoJ(" not in proc.stdout
 
 
+def _data_names(text: str) -> list[str]:
+    """The names assigned between the program's data markers, in order."""
+    lines = text.splitlines()
+    block = lines[lines.index(DATA_BEGIN) + 1:lines.index(DATA_END)]
+    return [line.split(" = ")[0] for line in block if re.match(r"[A-Z_]+ = ", line)]
+
+
+def test_ur_rtde_script_is_the_program_with_the_skill_filled_in(run_dir, tmp_path):
+    """The program in the package runs as it stands (placeholder data); an export is that
+    file with its docstring's run paragraph and its data block filled in, nothing else."""
+    program = program_text()
+    assert program == (ROOT / "shared/skillbus/runs/export/ur_rtde_program.py").read_text()
+    proc = subprocess.run([sys.executable, "-I", "-", "--dry-run"], input=program, cwd=tmp_path,
+                          capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.splitlines()[-1] == "dry run: nothing was sent"
+    assert len(parse_servo_lines(proc.stdout.splitlines(), "servoJ")) == 3
+
+    out = tmp_path / "skill.py"
+    assert export_cli(str(run_dir), "--format", "ur-rtde", "--out", str(out)) == 0
+    script = out.read_text()
+    assert _data_names(script) == _data_names(program)  # the placeholder names what an export writes
+    body = program[program.index(DATA_END):]
+    assert script.endswith(body)  # the code after the data block, as it is
+    usage = program[program.index("\n\n    python3 THIS_FILE --dry-run"):program.index(DATA_BEGIN)]
+    assert script.count(usage) == 1  # the docstring's usage lines and the imports, as they are
+    with pytest.raises(RuntimeError, match="not one data block"):
+        fill_program(program.replace(DATA_END, ""), "doc", "DATA = 1")
+
+
 @pytest.mark.skipif(importlib.util.find_spec("rtde_control") is not None, reason="ur_rtde is installed here")
 def test_ur_rtde_script_without_ur_rtde_does_not_start(run_dir, tmp_path):
     out = tmp_path / "skill.py"
@@ -328,7 +363,7 @@ def test_ros2_bag_holds_the_joint_trajectory_of_ros2_yaml(run_dir, stored, tmp_p
     assert info["storage_identifier"] == "mcap"
     assert info["message_count"] == 1
     assert info["relative_file_paths"] == ["skill_bag.mcap"]
-    assert info["starting_time"]["nanoseconds_since_epoch"] == export.BAG_TIME_NS
+    assert info["starting_time"]["nanoseconds_since_epoch"] == BAG_TIME_NS
     # Version 8: the QoS profiles are a string (Humble's rosbag2 cannot read version 9's list).
     assert info["version"] == 8
     (topic,) = info["topics_with_message_count"]
@@ -343,7 +378,7 @@ def test_ros2_bag_holds_the_joint_trajectory_of_ros2_yaml(run_dir, stored, tmp_p
         ("/scaled_joint_trajectory_controller/joint_trajectory", "trajectory_msgs/msg/JointTrajectory")]
     assert "trajectory_msgs/JointTrajectoryPoint[] points" in connections[0].msgdef.data  # the definition is in
     (_, timestamp, msg), = messages
-    assert timestamp == export.BAG_TIME_NS
+    assert timestamp == BAG_TIME_NS
     assert (msg.header.stamp.sec, msg.header.stamp.nanosec, msg.header.frame_id) == (0, 0, "")
     assert msg.joint_names == list(JOINT_NAMES)
     points = msg.points
@@ -456,7 +491,7 @@ def test_best_exports_the_best_weights(run_dir, stored, tmp_path):
 
 
 # ------------------------------------------------------------------- refusals
-@pytest.mark.parametrize("fmt", export.FORMATS)
+@pytest.mark.parametrize("fmt", FORMATS)
 def test_a_too_fast_trajectory_is_refused(run_dir, stored, tmp_path, capsys, fmt):
     _, arrays = stored
     weights = arrays["weights"].copy()
@@ -577,12 +612,12 @@ def test_bad_format_and_missing_options_are_usage_errors(run_dir, tmp_path, caps
             export_cli(str(run_dir), *argv)
         assert exc.value.code == 2
     assert "invalid choice: 'gcode'" in capsys.readouterr().err
-    with pytest.raises(export.ExportError, match="--format is 'gcode'"):
-        export.ExportOptions(format="gcode")
+    with pytest.raises(ExportError, match="--format is 'gcode'"):
+        ExportOptions(format="gcode")
     # The command line offers exactly the module's formats.
     sub = next(a for a in build_parser()._actions if a.dest == "command")
     fmt = next(a for a in sub.choices["export"]._actions if a.dest == "format")
-    assert tuple(fmt.choices) == export.FORMATS
+    assert tuple(fmt.choices) == FORMATS
 
 
 def test_writes_are_atomic_and_a_refusal_keeps_the_old_file(run_dir, stored, tmp_path, capsys):
@@ -602,7 +637,7 @@ def test_writes_are_atomic_and_a_refusal_keeps_the_old_file(run_dir, stored, tmp
 
 
 def test_the_same_run_and_options_give_the_same_bytes(run_dir, tmp_path):
-    for fmt in export.FORMATS:
+    for fmt in FORMATS:
         # In two folders under the same name: a ros2 bag's .mcap is named after its folder.
         a, b = tmp_path / "a" / f"skill.{fmt}", tmp_path / "b" / f"skill.{fmt}"
         assert export_cli(str(run_dir), "--format", fmt, "--out", str(a)) == 0
@@ -614,22 +649,22 @@ def test_the_same_run_and_options_give_the_same_bytes(run_dir, tmp_path):
 
 def test_library_api(run_dir, stored):
     _, arrays = stored
-    traj = export.load_trajectory(run_dir, rate=RATE)
+    traj = load_trajectory(run_dir, rate=RATE)
     assert traj.n_samples == 376 and traj.policy == "final" and traj.task == "paper_5_1"
     np.testing.assert_allclose(traj.q, arrays["q_commanded"], rtol=0, atol=ATOL)
-    export.check_trajectory(traj)  # within the limits: no exception
-    ros2 = export.ExportOptions(format="ros2")
-    with pytest.raises(export.ExportError, match="writes a rosbag2 folder, not text"):
-        export.render(traj, ros2)
-    points = export.joint_trajectory_points(traj, ros2)  # what ros2-yaml writes and the ros2 bag holds
+    check_trajectory(traj)  # within the limits: no exception
+    ros2 = ExportOptions(format="ros2")
+    with pytest.raises(ExportError, match="writes a rosbag2 folder, not text"):
+        render(traj, ros2)
+    points = joint_trajectory_points(traj, ros2)  # what ros2-yaml writes and the ros2 bag holds
     assert len(points) == 376 and points.sec_nanosec(0) == (15, 0) and points.sec_nanosec(375) == (18, 0)
-    msg = export.ros2_message(traj, ros2)
+    msg = ros2_message(traj, ros2)
     assert msg.__msgtype__ == "trajectory_msgs/msg/JointTrajectory" and len(msg.points) == 376
     np.testing.assert_array_equal(msg.points[200].positions, points.positions[200].astype(float))
     t = np.arange(3) / RATE
     q = np.zeros((3, 6))
     q[1, 4] = 0.03  # 3.75 rad/s, and 1875 rad/s^2 from rest
-    problems = export.limit_violations(t, q, RATE)
+    problems = limit_violations(t, q, RATE)
     assert [p.kind for p in problems] == ["acceleration", "speed"]
     expected = "wrist_2_joint speed 3.75 rad/s at t = 0.008 s, limit 3.1416 rad/s (2 samples over)"
     assert problems[1].describe() == expected

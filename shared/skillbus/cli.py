@@ -72,7 +72,7 @@ def _cmd_summary(args: argparse.Namespace) -> int:
 
 
 def _cmd_export(args: argparse.Namespace) -> int:
-    from skillbus.runs.export import run_command
+    from skillbus.runs.export.command import run_command
 
     return run_command(args)
 
@@ -112,7 +112,7 @@ def _summary_args(p: argparse.ArgumentParser) -> None:
 
 
 def _export_args(p: argparse.ArgumentParser) -> None:
-    # Defaults (None) and validation live in skillbus.runs.export, imported only when this runs.
+    # Defaults (None) and validation live in skillbus.runs.export (options, command), imported only when this runs.
     p.add_argument("run", help="run folder")
     p.add_argument("--format", required=True, choices=("urscript", "ur-rtde", "csv", "ros2-yaml", "ros2"),
                    help="ros2: a rosbag2 (MCAP) holding one JointTrajectory; ros2-yaml: the same for ros2 topic pub")

@@ -1,9 +1,10 @@
 """What a run leaves and what is made of it: the run folder (run.json, curve.csv, result.npz),
 summaries of finished runs, their Rerun recordings, and the learned skill exported for a robot.
 
-Modules: ``export``, ``folder``, ``summary``, ``viz``. The names below
-are their faces, loaded on first use: importing the package loads none of its modules, so a
-command pays only for what it runs."""
+Modules: ``export`` (a package: ``options``, ``skill``, ``limits``, the ``render_*`` of each
+format, ``command``), ``folder``, ``summary``, ``viz``. The names below are their faces,
+loaded on first use: importing the package loads none of its modules, so a command pays
+only for what it runs."""
 
 from __future__ import annotations
 
@@ -14,34 +15,34 @@ from typing import Any
 _FACE = {
     "APP_ID": "viz",
     "CURVE_COLUMNS": "folder",
-    "ExportError": "export",
-    "ExportOptions": "export",
-    "ExportResult": "export",
-    "FORMATS": "export",
-    "JointTrajectoryPoints": "export",
-    "LimitViolation": "export",
+    "ExportError": "export.options",
+    "ExportOptions": "export.options",
+    "ExportResult": "export.command",
+    "FORMATS": "export.options",
+    "JointTrajectoryPoints": "export.render_ros2",
+    "LimitViolation": "export.limits",
     "RUN_FORMAT": "folder",
     "RunFolder": "folder",
     "RunFolderError": "folder",
     "RunLogger": "viz",
-    "SkillTrajectory": "export",
+    "SkillTrajectory": "export.skill",
     "VizConfig": "viz",
     "WorkerLogger": "viz",
-    "check_trajectory": "export",
+    "check_trajectory": "export.limits",
     "default_run_dir": "folder",
-    "export_run": "export",
+    "export_run": "export.command",
     "format_summary": "summary",
-    "joint_trajectory_points": "export",
-    "limit_violations": "export",
-    "load_trajectory": "export",
+    "joint_trajectory_points": "export.render_ros2",
+    "limit_violations": "export.limits",
+    "load_trajectory": "export.skill",
     "open_in_viewer": "viz",
     "read_curve": "folder",
     "read_run": "folder",
     "read_summary": "summary",
-    "render": "export",
-    "ros2_message": "export",
-    "run_command": "export",
-    "write_ros2_bag": "export",
+    "render": "export.command",
+    "ros2_message": "export.render_ros2",
+    "run_command": "export.command",
+    "write_ros2_bag": "export.render_ros2",
 }
 
 __all__ = sorted(_FACE)
