@@ -14,7 +14,7 @@ from skillbus.learn.rollout import rollout
 from skillbus.robot.profiles import SimConfig
 from skillbus.task.spec import TaskError, parse_task
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 BASE = (ROOT / "tasks" / "paper_5_1.toml").read_text()
 TABLE = """
 [uncertainty]
