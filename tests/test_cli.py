@@ -44,7 +44,7 @@ def test_the_full_parser_knows_every_command_and_its_options():
     parser = build_parser()
     for name in commands():
         args = {"learn": ["learn", "t.toml"], "check": ["check", "t.toml"], "view": ["view", "r"],
-                "summary": ["summary", "r"], "export": ["export", "r", "--format", "csv", "--out", "o"],
+                "summary": ["summary", "r"], "transfer": ["transfer", "r"], "export": ["export", "r", "--format", "csv", "--out", "o"],
                 "demos": ["demos", "list"]}.get(name, [name])
         ns = parser.parse_args(args)
         assert ns.command == name and callable(ns.func)
