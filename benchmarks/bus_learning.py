@@ -64,7 +64,8 @@ class PoolEvaluator:
 
     def evaluate(self, task, weights, keep_execution=False):
         keep = [keep_execution] * len(weights) if isinstance(keep_execution, bool) else list(keep_execution)
-        return self.pool.map(_pool_rollout, [(str(TASK), w, k) for w, k in zip(weights, keep)], chunksize=1)
+        jobs = [(str(TASK), w, k) for w, k in zip(weights, keep, strict=True)]
+        return self.pool.map(_pool_rollout, jobs, chunksize=1)
 
     def close(self) -> None:
         self.pool.close()
@@ -98,7 +99,7 @@ class RayEvaluator:
 
     def evaluate(self, task, weights, keep_execution=False):
         keep = [keep_execution] * len(weights) if isinstance(keep_execution, bool) else list(keep_execution)
-        return list(self.pool.map(lambda a, wk: a.rollout.remote(*wk), list(zip(weights, keep))))
+        return list(self.pool.map(lambda a, wk: a.rollout.remote(*wk), list(zip(weights, keep, strict=True))))
 
     def close(self) -> None:
         self.ray.shutdown()

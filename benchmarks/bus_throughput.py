@@ -311,8 +311,8 @@ class Bench:
         self.rec = {p: {f: [0.0] * B for f in FIELDS} for p in PATHS}  # per path, per batch
         self.costs: dict[str, list] = {p: [None] * B for p in PATHS}
         self.extra: dict[str, list] = {p: [None] * B for p in ("inproc", "bus1", "bus2")}  # via-point, tracking errors
-        self.warmups = {p: 0 for p in PATHS}
-        self.counters_timed = {k: 0 for k in COUNTERS}
+        self.warmups = dict.fromkeys(PATHS, 0)
+        self.counters_timed = dict.fromkeys(COUNTERS, 0)
         self.second: str | None = None  # name of the running second worker
         self.run_id = f"bench-bus-{os.getpid()}"
         self.idle_cpu_fraction = 0.0
@@ -522,7 +522,7 @@ def check_identical(bench: Bench) -> dict[str, bool]:
     for p in ("bus1", "bus2"):
         got = [e for batch in extra[p] for e in batch]
         identical[p] = identical[p] and len(got) == len(ref_extra) and all(
-            a[0].tobytes() == b[0].tobytes() and a[1] == b[1] for a, b in zip(ref_extra, got))
+            a[0].tobytes() == b[0].tobytes() and a[1] == b[1] for a, b in zip(ref_extra, got, strict=True))
     li, lb = np.array(bench.light_raw["costs_in"]), np.array(bench.light_raw["costs_bus"])
     identical["light_bus1"] = bool(li.shape == lb.shape and li.tobytes() == lb.tobytes())
     print(f"per-step costs bit-identical to in-process: {identical}")
@@ -729,7 +729,7 @@ def write_results(bench: Bench, numbers: dict, identical: dict[str, bool]) -> No
         "light": numbers["light"],
         "capacity": numbers["capacity"],
         "load_average_at_end": list(os.getloadavg()),
-        "finished_utc": _dt.datetime.now(_dt.timezone.utc).isoformat(),
+        "finished_utc": _dt.datetime.now(_dt.UTC).isoformat(),
     }
     args.out.write_text(json.dumps(out, indent=2) + "\n")
     print(f"\nwrote {args.out.relative_to(ROOT) if args.out.is_relative_to(ROOT) else args.out}")

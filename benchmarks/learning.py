@@ -372,7 +372,7 @@ def main(argv: list[str] | None = None) -> int:
         for p in args.tasks
     ]
     started = time.perf_counter()
-    date = _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
+    date = _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds")
     load_start = list(os.getloadavg())
     machine = machine_info()  # at the start: the commit the workers import
     runs: list[dict] = []

@@ -288,7 +288,7 @@ def time_rollouts(task_paths: list[str], profiles: list[str], reps: int) -> list
         for task in tasks.values():  # warm-up: load the URDF, fill the caches
             rollout(task, mean)
         times: dict[str, dict[str, list[float]]] = {k: {"mean": [], "perturbed": []} for k in tasks}
-        stops: dict[str, int] = {k: 0 for k in tasks}
+        stops: dict[str, int] = dict.fromkeys(tasks, 0)
         load_before = list(os.getloadavg())
         for i in range(reps):
             for name, task in tasks.items():
@@ -531,7 +531,7 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(f"algorithm(s) {', '.join(missing)} not in skillbus.learn.algorithms.ALGORITHMS ({', '.join(KNOWN)})")
 
     started = time.perf_counter()
-    date = _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
+    date = _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds")
     load_start = list(os.getloadavg())
     machine = machine_info()  # at the start: the commit the workers import
     try:

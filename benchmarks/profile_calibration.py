@@ -114,8 +114,9 @@ def simulate(profile: str) -> dict:
 def read_rtde(path: Path) -> dict:
     """timestamp, target_q_0..5, actual_q_0..5 of an RTDE CSV (comma or space separated)."""
     with open(path) as f:
-        header = f.readline().replace(",", " ").split()
-    data = np.loadtxt(path, skiprows=1, delimiter="," if "," in open(path).readline() else None)
+        first = f.readline()
+    header = first.replace(",", " ").split()
+    data = np.loadtxt(path, skiprows=1, delimiter="," if "," in first else None)
     col = {name: i for i, name in enumerate(header)}
     try:
         t = data[:, col["timestamp"]]

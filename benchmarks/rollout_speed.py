@@ -119,7 +119,7 @@ def make_bare(task, q_cmd: np.ndarray, qd_sent: np.ndarray):
     restore = pybullet.restoreState
     reset_joint = pybullet.resetJointState
     POSITION = pybullet.POSITION_CONTROL
-    pairs = list(zip(joints, start))
+    pairs = list(zip(joints, start, strict=True))
 
     def reset() -> None:
         restore(saved, physicsClientId=c)
@@ -275,7 +275,7 @@ def main(argv: list[str] | None = None) -> int:
     ratio_of_medians = stats["rollout"]["median_ms"] / stats["bare"]["median_ms"]
     result = {
         "command": ".venv/bin/python benchmarks/rollout_speed.py " + " ".join(argv or sys.argv[1:]),
-        "date_utc": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
+        "date_utc": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
         "machine": machine,
         "pinned_cpu": cpu,
         "task": task.name,

@@ -366,7 +366,7 @@ def test_learner_rejects_bad_messages_and_ignores_late_and_duplicate_results(ser
             ours.add(payload)
             put(bus.session, keys.result(run_id), payload)
             duplicates += 1
-            zeroed = dict(per_step=np.zeros_like(r.per_step), parts={k: 0.0 for k in r.parts},
+            zeroed = dict(per_step=np.zeros_like(r.per_step), parts=dict.fromkeys(r.parts, 0.0),
                           via_point_error=np.zeros_like(r.via_point_error))
             put(bus.session, keys.result(run_id), encode(Result(r.run_id, r.batch, r.index, r.attempt, "intruder", True, **zeroed)))
             intruders += 1

@@ -737,7 +737,7 @@ LOWER, UPPER = LIMITS["lower"], LIMITS["upper"]
 @st.composite
 def joint_paths(draw, n: int):
     """(n, 6): a ramp between two poses inside the UR5 limits, plus random noise; or random values."""
-    pose = st.tuples(*[st.floats(float(lo), float(hi)) for lo, hi in zip(LOWER, UPPER)]).map(np.array)
+    pose = st.tuples(*[st.floats(float(lo), float(hi)) for lo, hi in zip(LOWER, UPPER, strict=True)]).map(np.array)
     a, b = draw(pose), draw(pose)
     ramp = a + np.linspace(0, 1, n)[:, None] * (b - a)
     kind = draw(st.sampled_from(["ramp", "noisy", "random", "wide"]))
@@ -1025,7 +1025,7 @@ def test_regression_demo_npz_byte_flips_in_compressed_data(fuzz_dir, flips):
 
 def _npy_declaring(shape: tuple[int, ...]) -> bytes:
     """A .npy header declaring ``shape`` (float64), and no data."""
-    header = "{'descr': '<f8', 'fortran_order': False, 'shape': %r, }" % (shape,)
+    header = "{'descr': '<f8', 'fortran_order': False, 'shape': %r, }" % (shape,)  # noqa: UP031  (%: a dict's braces)
     header += " " * ((64 - (10 + len(header) + 1) % 64) % 64) + "\n"
     return b"\x93NUMPY\x01\x00" + struct.pack("<H", len(header)) + header.encode()
 

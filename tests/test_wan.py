@@ -86,7 +86,7 @@ def test_loss_drops_a_seeded_share_of_frames(wan):
             data = sink.recv(64)
             if data != b"warm":
                 got.add(int(data))
-    except socket.timeout:
+    except TimeoutError:
         pass
     assert 0.55 * 400 < len(got) < 0.85 * 400, len(got)
 

@@ -23,8 +23,9 @@ import queue
 import secrets
 import threading
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, replace
-from typing import Sequence, Union, assert_never
+from typing import assert_never
 
 import numpy as np
 
@@ -87,7 +88,7 @@ class _Token:
 
 
 #: What the evaluator's inbox holds: Zenoh's samples and the checker's answers.
-_Item = Union[_Sample, _Token, CheckerHello, CheckerAnswer, CheckerFailure]
+_Item = _Sample | _Token | CheckerHello | CheckerAnswer | CheckerFailure
 
 
 class NoWorkersError(SkillbusError, RuntimeError):
@@ -269,7 +270,7 @@ class BusEvaluator:
         self._queryables = [session.declare_queryable(key) for key, _ in served]
         self._threads = [
             threading.Thread(target=serve_queries, args=(q, key, answer), daemon=True)
-            for q, (key, answer) in zip(self._queryables, served)
+            for q, (key, answer) in zip(self._queryables, served, strict=True)
         ]
         for t in self._threads:
             t.start()

@@ -27,6 +27,7 @@ left unanswered).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import logging
 import os
 import queue
@@ -37,7 +38,7 @@ import threading
 import time
 from dataclasses import dataclass
 from multiprocessing.connection import Connection
-from typing import Any, Union
+from typing import Any
 
 import skillbus  # noqa: F401  (pins the floating point before numpy loads: this is the child's entry too)
 from skillbus.bus.rollout_wire import from_message
@@ -85,7 +86,7 @@ class CheckerFailure:
     message: str
 
 
-CheckerEvent = Union[CheckerHello, CheckerAnswer, CheckerFailure]
+CheckerEvent = CheckerHello | CheckerAnswer | CheckerFailure
 
 
 def _event(message: tuple) -> CheckerEvent:
@@ -111,10 +112,8 @@ def _child_main(argv: list[str] | None = None) -> int:
     parser.add_argument("--nice", type=int, default=0)
     args = parser.parse_args(argv)
     if args.nice > 0:
-        try:
+        with contextlib.suppress(OSError):  # not allowed here: it runs at the learner's priority
             os.nice(args.nice)
-        except OSError:  # not allowed here: it runs at the learner's priority
-            pass
     conn = Connection(args.fd)
     try:
         source, profile, digest, warm = conn.recv()

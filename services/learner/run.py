@@ -336,7 +336,7 @@ def run(cfg: LearnConfig) -> Path:
                 "algorithm": cfg.algorithm,
                 "seed": cfg.seed,
                 "max_updates": 1 if cfg.algorithm == "conditioning" else max_updates,
-                "started": _dt.datetime.now(_dt.timezone.utc).isoformat(),
+                "started": _dt.datetime.now(_dt.UTC).isoformat(),
                 "host": platform.node(),
                 "versions": _versions(),
                 "floating_point": _float_env(),
@@ -428,7 +428,7 @@ def run(cfg: LearnConfig) -> Path:
     folder.finish(
         arrays,
         {
-            "finished": _dt.datetime.now(_dt.timezone.utc).isoformat(),
+            "finished": _dt.datetime.now(_dt.UTC).isoformat(),
             "stop_reason": result.stop_reason,
             "updates": int(last["update"]),
             "rollouts": result.n_rollouts,

@@ -10,8 +10,9 @@ beside its own tools. ``order`` places a command in `skillbus --help`.
 from __future__ import annotations
 
 import argparse
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any, Callable
+from typing import Any
 
 __all__ = ["Command", "LOG_FORMAT", "ENTRY_POINTS"]
 

@@ -53,8 +53,9 @@ def test_user_password_authentication(services, tmp_path):
     endpoint = f"tcp/127.0.0.1:{port}"
     (tmp_path / "credentials.txt").write_text("worker:right-worker\nlearner:right-learner\n")
     router_cfg = tmp_path / "router.json5"
-    router_cfg.write_text(
-        "{ mode: \"router\", listen: { endpoints: [\"%s\"] }, scouting: { multicast: { enabled: false } }, "
+    router_cfg.write_text(  # % formatting: str.format would double every brace of the JSON5
+        "{ mode: \"router\", listen: { endpoints: [\"%s\"] }, "  # noqa: UP031
+        "scouting: { multicast: { enabled: false } }, "
         "transport: { auth: { usrpwd: { user: \"router\", password: \"router-secret\", dictionary_file: \"%s\" } } } }"
         % (endpoint, tmp_path / "credentials.txt")
     )
@@ -80,8 +81,9 @@ def test_tls(services, tmp_path):
     port = free_port()
     endpoint = f"tls/127.0.0.1:{port}"
     router_cfg = tmp_path / "router.json5"
-    router_cfg.write_text(
-        "{ mode: \"router\", listen: { endpoints: [\"%s\"] }, scouting: { multicast: { enabled: false } }, "
+    router_cfg.write_text(  # % formatting, as above
+        "{ mode: \"router\", listen: { endpoints: [\"%s\"] }, "  # noqa: UP031
+        "scouting: { multicast: { enabled: false } }, "
         "transport: { link: { tls: { listen_private_key: \"%s\", listen_certificate: \"%s\", "
         "root_ca_certificate: \"%s\" } } } }"
         % (endpoint, certs / "router-key.pem", certs / "router-cert.pem", certs / "ca-cert.pem")

@@ -46,7 +46,7 @@ def csv_file(path: Path, t: np.ndarray, q: np.ndarray, units: str = "deg", comme
     """A generic CSV recording; with comment_every, a comment and a blank line after every
     that many samples, so that the samples' file lines are not consecutive."""
     lines = [f"# units: {units}", ",".join(("time", *JOINT_NAMES))]
-    for i, (ti, row) in enumerate(zip(t.tolist(), q.tolist())):
+    for i, (ti, row) in enumerate(zip(t.tolist(), q.tolist(), strict=True)):
         lines.append(",".join(repr(v) for v in (ti, *row)))
         if comment_every and (i + 1) % comment_every == 0:
             lines += ["# operator paused", ""]
@@ -100,7 +100,7 @@ def test_round_trip_raw_item_bytes_item_raw_bit_for_bit(tmp_path):
     data = encode(reply)
     back = decode(data, DemoReply)
     assert encode(back) == data
-    for item, raw in zip(back.demos, raws):
+    for item, raw in zip(back.demos, raws, strict=True):
         assert_same_raw(raw_from_item(item), raw)
         assert item.n_samples == raw.n_samples
         assert np.float64(item.duration).tobytes() == np.float64(float(raw.t[-1]) - float(raw.t[0])).tobytes()

@@ -127,10 +127,10 @@ class Cluster:
         self.spec = workers  # name -> (rtt, rollout)
         self.liars = liars or {}
         self.events: list = []
-        self.busy_until = {w: 0.0 for w in workers}
+        self.busy_until = dict.fromkeys(workers, 0.0)
         self.seq = 0
-        self.sent: dict[str, int] = {w: 0 for w in workers}
-        self.max_in_flight: dict[str, int] = {w: 0 for w in workers}
+        self.sent: dict[str, int] = dict.fromkeys(workers, 0)
+        self.max_in_flight: dict[str, int] = dict.fromkeys(workers, 0)
         self.verifies = 0
         self.now = 0.0
 
@@ -474,7 +474,7 @@ def test_64_workers_at_100_ms_run_every_roll_out_exactly_once_within_their_windo
     for b in range(1, 21):
         c.run_batch(b, 200)
         assert c.d.results() == [value(i) for i in range(200)]
-    for w, stats in c.d.workers.items():
+    for w in c.d.workers:
         assert c.max_in_flight[w] <= c.d.config.max_window
     assert [q["worker"] for q in c.d.quarantined] == ["w13"]
     assert c.d.workers["w13"].quarantined

@@ -51,7 +51,7 @@ class OtherClassEvaluator:
 
     def evaluate(self, of_task, weights, keep_execution=False):
         flags = keep_flags(keep_execution, len(weights))
-        for i, (w, keep) in enumerate(zip(weights, flags)):
+        for i, (w, keep) in enumerate(zip(weights, flags, strict=True)):
             self.process.check(0, i, np.array(w), keep)
         results: dict[int, object] = {}
         while len(results) < len(weights):

@@ -170,7 +170,7 @@ def assert_same(a, b, where: str = "message") -> None:
             assert_same(a[k], b[k], f"{where}.{k}")
     elif isinstance(a, list):
         assert len(a) == len(b), f"{where}: {len(a)} items against {len(b)}"
-        for i, (x, y) in enumerate(zip(a, b)):
+        for i, (x, y) in enumerate(zip(a, b, strict=True)):
             assert_same(x, y, f"{where}[{i}]")
     elif isinstance(a, float):
         assert struct.pack("<d", a) == struct.pack("<d", b), f"{where}: {a!r} against {b!r}"
@@ -755,7 +755,7 @@ def test_session_settings_are_the_services():
         checked.add(key)
     assert checked == {"mode", "connect/endpoints", "scouting/multicast/enabled", "transport/link/rx/max_message_size"}
     assert json.loads(row(rows, "`transport/link/rx/max_message_size`")[1].strip("`")) == BUS_MAX_MESSAGE_BYTES
-    assert BUS_MAX_MESSAGE_BYTES > messages.LIMITS.max_message_bytes  # the largest message fits, with its framing
+    assert messages.LIMITS.max_message_bytes < BUS_MAX_MESSAGE_BYTES  # the largest message fits, with its framing
     timed = zenoh_config(TransportConfig(connect_timeout=2.5))
     assert json.loads(timed.get_json("connect/timeout_ms")) == 2500
     assert json.loads(timed.get_json("connect/exit_on_failure")) is True
@@ -837,7 +837,7 @@ def test_promp_basis_is_the_library_basis():
              (task_with(0.02, 125.0), rng.normal(0.0, 1.0, EXAMPLE_TASK.n_weights))]
     for task, weights in cases:
         mine = commanded(list(weights), task.promp.n_basis, task.skill.duration, task.sim.control_rate)
-        for name, ref, lib in zip(("q", "qd", "qdd"), mine, commanded_trajectory(task, weights)):
+        for name, ref, lib in zip(("q", "qd", "qdd"), mine, commanded_trajectory(task, weights), strict=True):
             ref = np.array(ref)
             assert ref.shape == lib.shape == (task.n_steps, 6), name
             np.testing.assert_allclose(ref, lib, rtol=1e-9, atol=1e-9 * max(1.0, np.abs(lib).max()), err_msg=name)

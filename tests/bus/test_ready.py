@@ -128,7 +128,7 @@ def test_worker_with_two_processes_lists_both_and_rewrites_the_file_for_a_replac
     pids = [w["pid"] for w in info["workers"]]
     assert len(set(ids)) == 2 and len(set(pids)) == 2 and parent.pid not in pids
     assert all(_ppid(pid) == parent.pid for pid in pids)  # the parent's worker processes
-    assert all(f"worker {wid} serving (pid {pid})" in wlog.read_text() for wid, pid in zip(ids, pids))
+    assert all(f"worker {wid} serving (pid {pid})" in wlog.read_text() for wid, pid in zip(ids, pids, strict=True))
     wait_for(lambda: set(ids) <= _live_workers(endpoint), 10, "both tokens")
     # A crashed worker process is replaced: the file lists the replacement once it serves.
     os.kill(pids[0], signal.SIGKILL)

@@ -102,7 +102,7 @@ def test_floods_of_maximal_messages_leave_router_and_worker_memory_flat(services
             for _ in range(per_round):
                 put(flood, keys.job(wid), maximal)
             put(flood, keys.job(wid), oversized)
-            wait_for(lambda: wlog.read_text().count("rejected a job message") >= per_round * (r + 1), 60,
+            wait_for(lambda want=per_round * (r + 1): wlog.read_text().count("rejected a job message") >= want, 60,
                      f"the worker to refuse round {r}")
             # The floor of five samples 0.1 s apart: what the process keeps, not the message
             # its allocator is still handing back when one sample is taken.

@@ -241,7 +241,7 @@ def test_three_foreign_recordings_list_every_problem(task):
     demos = planned(task, 3, seed=4)
     names = ["rtde_pick.csv", "rtde_place.csv", "rtde_wave.csv"]
     foreign = []
-    for i, (d, name) in enumerate(zip(demos, names)):
+    for i, (d, name) in enumerate(zip(demos, names, strict=True)):
         d = moved_start(d, SHOULDER_LIFT, 1.49 - 0.1 * i, source=name)
         d = moved_goal(d, ELBOW, 0.4 + 0.1 * i)
         foreign.append(stretched(d, 1.6))

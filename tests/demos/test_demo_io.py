@@ -129,7 +129,7 @@ def csv_lines(
 ) -> list[str]:
     lines = [] if units is None else [f"# units: {units}"]
     lines.append(delimiter.join((time, *names)))
-    for ti, row in zip(t.tolist(), q.tolist()):
+    for ti, row in zip(t.tolist(), q.tolist(), strict=True):
         lines.append(delimiter.join(repr(v) for v in (ti, *row)))
     return lines
 
@@ -158,7 +158,8 @@ def write_npz(path: Path, **arrays) -> Path:
     return path
 
 
-def load(path, units=None, fmt="auto", limits=DemoLimits()) -> CheckedDemo:
+def load(path, units=None, fmt="auto", limits=None) -> CheckedDemo:
+    limits = limits or DemoLimits()
     return check_demo(read_demo_file(path, units=units, fmt=fmt), limits)
 
 
@@ -453,7 +454,7 @@ def test_compare_to_skill():
 
 
 # ==================================================================== bad inputs
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _ur_default(delimiter: str) -> tuple[str, ...]:
     return tuple(rtde_lines(*trajectory(), delimiter=delimiter))
 

@@ -86,7 +86,7 @@ def cdr(stamp_ns: int, names, positions, distro: str = "humble") -> bytes:
 
 
 def ur5_cdr(stamp_ns: int, q_row, order, prefix: str = "", distro: str = "humble") -> bytes:
-    values = dict(zip(JOINT_NAMES, np.asarray(q_row).tolist()), **{GRIPPER: 0.42})
+    values = dict(zip(JOINT_NAMES, np.asarray(q_row).tolist(), strict=True), **{GRIPPER: 0.42})
     return cdr(stamp_ns, [n if n == GRIPPER else prefix + n for n in order], [values[n] for n in order], distro)
 
 

@@ -115,7 +115,7 @@ def joint_state(store, stamp_ns: int, names, positions):
 
 
 def ur5_message(store, stamp_ns: int, q_row: np.ndarray, order) -> object:
-    values = dict(zip(JOINT_NAMES, q_row.tolist()), **{GRIPPER: 0.42})
+    values = dict(zip(JOINT_NAMES, q_row.tolist(), strict=True), **{GRIPPER: 0.42})
     return joint_state(store, stamp_ns, order, [values[n] for n in order])
 
 
@@ -250,7 +250,7 @@ def test_time_ranges_cut_exactly_their_samples(bags, stamps):
     raws = read_bag_demos(bags["mcap"], stamps=stamps, ranges=ranges)
     assert len(raws) == 3
     ns = s.header_ns if stamps == "header" else s.bag_ns
-    for raw, (start, end) in zip(raws, ranges):
+    for raw, (start, end) in zip(raws, ranges, strict=True):
         inside = (rel >= start) & (rel <= (rel[-1] if end is None else end))
         assert np.array_equal(raw.t, ns[inside] / 1e9) and np.array_equal(raw.q, s.q[inside])
         first, last = np.flatnonzero(inside)[[0, -1]]
@@ -268,7 +268,7 @@ def test_rest_detection_cuts_one_demo_per_motion(bags, kind):
     raws = read_bag_demos(bags[kind], split="rest")
     assert len(raws) == 3  # the 0.4 s hesitation in the second motion is shorter than the 1 s rest
     previous_last = -1
-    for raw, (first, last) in zip(raws, s.motions):
+    for raw, (first, last) in zip(raws, s.motions, strict=True):
         a, b = raw.meta["messages"]
         assert previous_last < a  # in time order, no sample in two demos
         previous_last = b
@@ -568,13 +568,13 @@ def test_bags_import_into_the_recorder_end_to_end(services, bags, tmp_path):
     finally:
         session_.close()
     assert [item.source for item in stored] == [raw.source for raw in expected]
-    for item, raw in zip(stored, expected):
+    for item, raw in zip(stored, expected, strict=True):
         assert item.fmt == "rosbag" and item.units == "rad"
         assert np.array_equal(item.t, raw.t) and np.array_equal(item.q, raw.q)  # exactly as in the bag
         meta = json.loads(item.meta_json)
         assert meta["bag"] == str(bags["mcap"]) and meta["topic"] == "/joint_states" and meta["split"] == "rest"
     rel = s.rel("bag")
-    for item, text in zip(from_ros1, ranges):
+    for item, text in zip(from_ros1, ranges, strict=True):
         start, end = parse_range(text)
         inside = (rel >= start) & (rel <= end)
         assert np.array_equal(item.t, s.bag_ns[inside] / 1e9) and np.array_equal(item.q, s.q[inside])

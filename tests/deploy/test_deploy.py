@@ -394,15 +394,15 @@ def test_compose_secure_override_mounts_each_identity_where_its_config_looks():
                *(f"client-{identity}.json5" for identity in CLIENT_IDENTITY.values())}
     assert {interpolate(s["file"]).removeprefix("./secrets/") for s in secrets.values()} <= written
     assert set(secure["services"]) == set(base["services"])
+    # The same command but for the transport: --config and a tls/ endpoint.
+    strip = {"--config", "--connect", "--listen"}
+
+    def rest(a):
+        return [x for i, x in enumerate(a) if x not in strip and (i == 0 or a[i - 1] not in strip)]
     for name, service in secure["services"].items():
         argv = argv_of(service["command"])
         parse_skillbus(argv)
         base_argv = argv_of(base["services"][name]["command"])
-        # The same command but for the transport: --config and a tls/ endpoint.
-        strip = {"--config", "--connect", "--listen"}
-
-        def rest(a):
-            return [x for i, x in enumerate(a) if x not in strip and (i == 0 or a[i - 1] not in strip)]
         assert rest(argv) == rest(base_argv), name
         mounted = {}
         for ref in service["secrets"]:
@@ -706,7 +706,7 @@ def test_k8s_manifests_fit_together():
 
 
 def test_k8s_manifests_validate_against_the_kubernetes_schemas():
-    for file, doc in k8s_objects():
+    for _file, doc in k8s_objects():
         if "generateName" in doc["metadata"]:  # the validator wants a name
             doc = {**doc, "metadata": {**doc["metadata"], "name": doc["metadata"]["generateName"] + "x"}}
         kubernetes_validate.validate(doc, kubernetes_validate.latest_version(), strict=True)

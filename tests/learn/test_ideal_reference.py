@@ -31,7 +31,7 @@ def test_ideal_profile_reproduces_v01_curves(case):
     task = load_task(ROOT / case["task"])
     result = learn(task, case["algorithm"], case["seed"], max_updates=case["updates"])
     rows = [{k: (float(v).hex() if isinstance(v, float) else v) for k, v in row.items() if k in ref}
-            for row, ref in zip(result.curve, case["curve"])]
+            for row, ref in zip(result.curve, case["curve"], strict=False)]  # the lengths: asserted next
     assert len(result.curve) == len(case["curve"])
     assert rows == case["curve"]
     assert hashlib.sha256(np.ascontiguousarray(result.weights).tobytes()).hexdigest() == case["weights_sha256"]

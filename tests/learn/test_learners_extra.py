@@ -8,6 +8,7 @@ via-point positions through executed = J * commanded + offset.
 
 from __future__ import annotations
 
+import itertools
 import json
 from pathlib import Path
 
@@ -221,7 +222,7 @@ def test_cma_es_is_seeded_by_our_generator_only(tmp_path, monkeypatch):
         lrn = build("cma-es", seed=11, n_rollouts=4)  # popsize < 6: cma's mirrored sampling too
         runs.append([step(lrn) for _ in range(5)])
         assert lrn.sigma == float(lrn._es.sigma)
-    for (b1, w1), (b2, w2) in zip(*runs):
+    for (b1, w1), (b2, w2) in zip(*runs, strict=True):
         np.testing.assert_array_equal(b1, b2)
         np.testing.assert_array_equal(w1, w2)
     global_after = np.random.get_state()
@@ -273,7 +274,7 @@ def test_ilc_converges_on_a_scaled_and_offset_plant():
     # e_{k+1} = (1 - L J) e_k = 0.1 e_k: 0.07 rad, then ten times smaller each update.
     assert errors[0] > 0.05
     assert errors[6] < 1e-6
-    assert all(b < 0.2 * a for a, b in zip(errors[:7], errors[1:7]))
+    assert all(b < 0.2 * a for a, b in itertools.pairwise(errors[:7]))
     assert lrn.gain == 1.0 and lrn.n_gain_halvings == 0
 
 
@@ -292,7 +293,7 @@ def test_ilc_first_rollout_is_the_conditioning_and_each_step_moves_the_target():
     e = plant_errors(batch)
     weights = lrn.tell(quadratic_costs(batch), e)
     np.testing.assert_array_equal(lrn.targets, DESIRED - 0.6 * e[0])
-    moved = [ViaPoint(v.time, q, v.std) for v, q in zip(VIA, lrn.targets)]
+    moved = [ViaPoint(v.time, q, v.std) for v, q in zip(VIA, lrn.targets, strict=True)]
     np.testing.assert_allclose(weights, PROMP.condition(moved).mean, rtol=1e-12, atol=1e-12)
     np.testing.assert_array_equal(lrn.ask()[0], weights)  # then ask() is the current policy
     assert lrn.sigma == 0.0

@@ -89,7 +89,7 @@ def assert_same(a: Run, b: Run) -> None:
     assert ra.stop_reason == rb.stop_reason and ra.n_rollouts == rb.n_rollouts
     assert np.array_equal(ra.final.cost.per_step, rb.final.cost.per_step)
     assert len(a.updates) == len(b.updates) == len(ra.curve)
-    for (row_a, cost_a, kept_a, batch_a), (row_b, cost_b, kept_b, batch_b) in zip(a.updates, b.updates):
+    for (row_a, cost_a, kept_a, batch_a), (row_b, cost_b, kept_b, batch_b) in zip(a.updates, b.updates, strict=True):
         assert no_wall([row_a]) == no_wall([row_b]) and kept_a and kept_b
         assert np.array_equal(cost_a, cost_b) and np.array_equal(batch_a, batch_b)
     assert no_wall_checkpoints(a.checkpoints) == no_wall_checkpoints(b.checkpoints)

@@ -252,7 +252,7 @@ def test_pi2_update_does_not_mutate_inputs():
     w, eps, c = rng.normal(size=10), rng.normal(size=(3, 10)), rng.uniform(size=(3, 20))
     copies = [a.copy() for a in (w, eps, c, phi)]
     pi2_update(w, eps, c, phi, control_weight=0.5)
-    for a, b in zip((w, eps, c, phi), copies):
+    for a, b in zip((w, eps, c, phi), copies, strict=True):
         np.testing.assert_array_equal(a, b)
 
 

@@ -353,7 +353,7 @@ def test_fit_and_from_demos_do_not_mutate_inputs():
     copies = [(t.copy(), q.copy()) for t, q in demos]
     fit_weights(demos[0][0], demos[0][1], BasisFunctions(N_BASIS, DURATION))
     ProMP.from_demos(demos, N_BASIS, DURATION)
-    for (t, q), (t0, q0) in zip(demos, copies):
+    for (t, q), (t0, q0) in zip(demos, copies, strict=True):
         np.testing.assert_array_equal(t, t0)
         np.testing.assert_array_equal(q, q0)
 

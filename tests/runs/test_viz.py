@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import json
 import subprocess
 import sys
@@ -131,7 +132,7 @@ def test_joint_transforms_match_rerun_urdf_joints():
     for name in JOINT_NAMES:
         joint = tree.get_joint_by_name(name)
         translation, quaternion = joint_transforms(joint, values)
-        for v, tr, qu in zip(values, translation, quaternion):
+        for v, tr, qu in zip(values, translation, quaternion, strict=True):
             ref = joint.compute_transform(float(v), clamp=False)
             ref_q = np.array(ref.quaternion.as_arrow_array().to_pylist()[0])
             ref_t = np.array(ref.translation.as_arrow_array().to_pylist()[0])
@@ -141,7 +142,7 @@ def test_joint_transforms_match_rerun_urdf_joints():
 
 def _link_origins(tree, q) -> list[np.ndarray]:
     """Origins of every URDF link at joint angles ``q`` (JOINT_NAMES order), in the root frame."""
-    angles = dict(zip(JOINT_NAMES, q))
+    angles = dict(zip(JOINT_NAMES, q, strict=True))
     frames = {tree.root_link().name: np.eye(4)}
     pending = list(tree.joints())
     while pending:
@@ -183,7 +184,7 @@ def test_the_3d_view_opens_on_the_whole_arm_and_its_path():
         task = tomllib.loads((ROOT / "tasks" / f"{name}.toml").read_text())
         stops = [task["skill"]["start"], *(v["q"] for v in task["via_points"] if "q" in v), task["skill"]["goal"]]
         stops = np.array(stops, dtype=float)
-        poses = [a + w * (b - a) for a, b in zip(stops[:-1], stops[1:]) for w in np.linspace(0, 1, 6)]
+        poses = [a + w * (b - a) for a, b in itertools.pairwise(stops) for w in np.linspace(0, 1, 6)]
         points = np.array([p for q in poses for p in _link_origins(tree, q)]) - position
         depth = points @ forward
         assert (depth > 0.3).all(), name
@@ -231,7 +232,7 @@ def test_the_urdf_frames_hang_off_the_robot_entity(runs):
         if "Transform3D:parent_frame" in batch.schema.names:
             parents = batch.column("Transform3D:parent_frame").to_pylist()
             children = batch.column("Transform3D:child_frame").to_pylist()
-            edges += [(chunk.entity_path, p[0], c[0]) for p, c in zip(parents, children)]
+            edges += [(chunk.entity_path, p[0], c[0]) for p, c in zip(parents, children, strict=True)]
     assert ("/robot/urdf_root", ROBOT_FRAME, "world") in edges
     parents = {p for _, p, _ in edges}
     children = {c for _, _, c in edges}

@@ -21,6 +21,7 @@ and skip without them. Every process started here is killed, with its group, at 
 from __future__ import annotations
 
 import base64
+import contextlib
 import glob
 import json
 import os
@@ -100,20 +101,19 @@ def _kill_group(proc: subprocess.Popen, timeout: float = 10) -> None:
                 continue
         except subprocess.TimeoutExpired:
             continue
-    try:
+    with contextlib.suppress(subprocess.TimeoutExpired):
         proc.wait(timeout)
-    except subprocess.TimeoutExpired:
-        pass
 
 
 def _learn(tmp_path: Path, out: Path, *extra: str, updates: int, env: dict | None = None) -> tuple[subprocess.Popen, Path]:
     log = tmp_path / "learn.log"
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "skillbus.cli", "learn", str(TASK), "--updates", str(updates), "--seed", "4",
-         "--out", str(out), "--no-progress", *extra],
-        stdout=open(log, "wb"), stderr=subprocess.STDOUT, start_new_session=True, cwd=tmp_path,
-        env={**os.environ, **(env or {})},
-    )
+    with open(log, "wb") as log_file:  # the child holds its own copy of the fd
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "skillbus.cli", "learn", str(TASK), "--updates", str(updates), "--seed", "4",
+             "--out", str(out), "--no-progress", *extra],
+            stdout=log_file, stderr=subprocess.STDOUT, start_new_session=True, cwd=tmp_path,
+            env={**os.environ, **(env or {})},
+        )
     return proc, log
 
 
@@ -136,12 +136,13 @@ class Chromium:
             os.dup2(a, 3)
             os.dup2(b, 4)
 
-        self.proc = subprocess.Popen(
-            [CHROMIUM, *CHROMIUM_FLAGS, f"--user-data-dir={profile}", f"--window-size={SIZE[0]},{SIZE[1]}",
-             "--remote-debugging-pipe", "about:blank"],
-            stdin=subprocess.DEVNULL, stdout=open(log, "wb"), stderr=subprocess.STDOUT, close_fds=False,
-            preexec_fn=fds, start_new_session=True,
-        )
+        with open(log, "wb") as log_file:
+            self.proc = subprocess.Popen(
+                [CHROMIUM, *CHROMIUM_FLAGS, f"--user-data-dir={profile}", f"--window-size={SIZE[0]},{SIZE[1]}",
+                 "--remote-debugging-pipe", "about:blank"],
+                stdin=subprocess.DEVNULL, stdout=log_file, stderr=subprocess.STDOUT, close_fds=False,
+                preexec_fn=fds, start_new_session=True,
+            )
         os.close(to_chrome)
         os.close(from_chrome)
         self._buf = b""
@@ -198,10 +199,8 @@ class Chromium:
 
     def close(self) -> None:
         for fd in (self._cmd, self._res):
-            try:
+            with contextlib.suppress(OSError):
                 os.close(fd)
-            except OSError:
-                pass
         _kill_group(self.proc)
 
 
@@ -312,10 +311,8 @@ def _kill_pids(pids: list[int], timeout: float = 10) -> None:
     """SIGTERM, then SIGKILL, these pids (the detached viewer is no child of ours)."""
     for sig in (signal.SIGTERM, signal.SIGKILL):
         for pid in pids:
-            try:
+            with contextlib.suppress(ProcessLookupError):
                 os.kill(pid, sig)
-            except ProcessLookupError:
-                pass
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline and any(map(_alive, pids)):
             time.sleep(0.1)
@@ -330,9 +327,9 @@ def xvfb(tmp_path):
     if not LAVAPIPE:
         pytest.skip("no software Vulkan renderer for the viewer (Debian: apt-get install mesa-vulkan-drivers)")
     read, write = os.pipe()
-    proc = subprocess.Popen([XVFB, "-displayfd", str(write), "-screen", "0", "1600x1000x24", "-nolisten", "tcp"],
-                            pass_fds=(write,), stdout=subprocess.DEVNULL, stderr=open(tmp_path / "xvfb.log", "wb"),
-                            start_new_session=True)
+    with open(tmp_path / "xvfb.log", "wb") as log_file:
+        proc = subprocess.Popen([XVFB, "-displayfd", str(write), "-screen", "0", "1600x1000x24", "-nolisten", "tcp"],
+                                pass_fds=(write,), stdout=subprocess.DEVNULL, stderr=log_file, start_new_session=True)
     os.close(write)
     try:
         ready = select.select([read], [], [], 30)[0]

@@ -55,7 +55,7 @@ def write_rtde(path: Path, delimiter: str = ",") -> tuple[np.ndarray, np.ndarray
     t, q = smooth()
     t = t + 1702540800.125  # RTDE time stamps are controller time, not 0
     rows = [delimiter.join(RTDE_COLUMNS)]
-    for ti, qi in zip(t, q):
+    for ti, qi in zip(t, q, strict=True):
         values = {"timestamp": ti, "robot_mode": 7, "safety_mode": 1, "runtime_state": 2, "speed_scaling": 1.0,
                   "actual_execution_time": 0.7}
         for i in range(6):
@@ -221,7 +221,7 @@ def _bad_files(tmp_path: Path) -> dict[str, tuple[Path, str]]:
 
     def csv_with(name: str, rows_fn, header="time,q0,q1,q2,q3,q4,q5", units="# units: rad"):
         lines = [units, header] if units else [header]
-        lines += [rows_fn(i, ti, qi) for i, (ti, qi) in enumerate(zip(t, q))]
+        lines += [rows_fn(i, ti, qi) for i, (ti, qi) in enumerate(zip(t, q, strict=True))]
         path = tmp_path / name
         path.write_text("\n".join(lines) + "\n")
         return path

@@ -179,7 +179,7 @@ def test_cost_does_not_mutate_inputs():
     goal = GOAL.copy()
     copies = [a.copy() for a in (q, qd, qdd, qdd_cmd, via_q, goal)]
     via_point_cost(q, qd, qdd, qdd_cmd, RATE, [1.5], via_q, goal, CostWeights())
-    for a, b in zip((q, qd, qdd, qdd_cmd, via_q, goal), copies):
+    for a, b in zip((q, qd, qdd, qdd_cmd, via_q, goal), copies, strict=True):
         np.testing.assert_array_equal(a, b)
 
 

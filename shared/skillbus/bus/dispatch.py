@@ -95,8 +95,9 @@ import heapq
 import math
 import statistics
 from collections import deque
+from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Any, Sequence, Union, assert_never
+from typing import Any, assert_never
 
 from skillbus.errors import UsageError
 
@@ -270,7 +271,7 @@ class Tick:
     """Time passed."""
 
 
-Event = Union[WorkerUp, WorkerDown, CreditIn, ResultIn, Garbage, ReferenceIn, ReferenceFailed, Tick]
+Event = WorkerUp | WorkerDown | CreditIn | ResultIn | Garbage | ReferenceIn | ReferenceFailed | Tick
 
 
 # ------------------------------------------------------------------------ actions
@@ -341,7 +342,7 @@ class Incompatible:
     numeric_class: str
 
 
-Action = Union[Send, Verify, Fail, Quarantine, Redispatched, Rejected, Spoofed, Incompatible]
+Action = Send | Verify | Fail | Quarantine | Redispatched | Rejected | Spoofed | Incompatible
 
 
 # ------------------------------------------------------------------------ state
@@ -1040,7 +1041,7 @@ class Dispatcher:
         """How many of ``n`` roll-outs each worker gets when each goes where it would come
         back first, given what the workers already hold (windows ignored). Stops once
         every worker with ``room`` has a share that fills it: the rest cannot be sent now."""
-        share = {w: 0 for w in usable}
+        share = dict.fromkeys(usable, 0)
         unfilled = sum(room.values())
         heap = []  # (when its next roll-out would come back, roll-outs it would hold, name, ...)
         for w in usable:
@@ -1087,7 +1088,7 @@ class Dispatcher:
                     stats.in_flight.discard(key)
                     stats.sent_at.pop(key, None)
         actions: list = []
-        usable = [w for w in self.usable()]
+        usable = list(self.usable())
         if self.batch is None or not usable:
             return actions
         self._cache = {}
@@ -1165,7 +1166,7 @@ class Dispatcher:
         actions: list = []
         running: dict[int, float] = {}  # index -> when its earliest attempt is expected back
         queue_eta = self._queue_etas()
-        for (index, attempt), deadline in self._deadline.items():
+        for index, attempt in self._deadline:
             if self._done[index] or index in self._held:
                 continue
             eta = queue_eta.get((index, attempt), self._eta.get((index, attempt), now))

@@ -23,6 +23,7 @@ deploy/local/up.sh and skillbus.testing.harness wait on it instead of reading lo
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 from pathlib import Path
@@ -59,10 +60,8 @@ class ReadyFile:
     def remove(self) -> None:
         if self.path is None:
             return
-        try:
+        with contextlib.suppress(FileNotFoundError):
             self.path.unlink()
-        except FileNotFoundError:
-            pass
 
 
 def add_ready_file_arg(parser: argparse.ArgumentParser, when: str) -> None:

@@ -4,7 +4,7 @@
 from __future__ import annotations
 
 import builtins
-from typing import Sequence
+from collections.abc import Sequence
 
 from skillbus.bus.demo_wire import item_from_raw, raw_from_item
 from skillbus.bus.transport import keys

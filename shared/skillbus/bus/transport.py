@@ -31,13 +31,14 @@ Key expressions (all built here, nowhere else; docs/protocol.md):
 from __future__ import annotations
 
 import argparse
+import contextlib
 import ctypes
 import json
 import logging
 import queue
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable
 
 import zenoh
 
@@ -178,10 +179,8 @@ def _return_large_buffers() -> None:
     if _BUFFERS_BOUND:
         return
     _BUFFERS_BOUND = True
-    try:
+    with contextlib.suppress(OSError, AttributeError):
         ctypes.CDLL("libc.so.6").mallopt(-3, 1 << 20)  # M_MMAP_THRESHOLD, 1 MiB
-    except (OSError, AttributeError):
-        pass
 
 
 _BUFFERS_BOUND = False
@@ -199,10 +198,8 @@ def release_memory() -> None:
     of LARGE_MESSAGE_BYTES or more, never per ordinary job (a trim walks every heap: about
     a millisecond). Nothing happens off glibc.
     """
-    try:
+    with contextlib.suppress(OSError, AttributeError):
         ctypes.CDLL("libc.so.6").malloc_trim(0)
-    except (OSError, AttributeError):
-        pass
 
 
 def open_session(cfg: TransportConfig) -> zenoh.Session:

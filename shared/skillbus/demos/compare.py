@@ -4,7 +4,7 @@ demo does not start or end where the other demos of the skill do."""
 from __future__ import annotations
 
 import math
-from typing import Sequence
+from collections.abc import Sequence
 
 import numpy as np
 

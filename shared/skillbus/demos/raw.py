@@ -8,8 +8,9 @@ numbers in the compact form an upload carries (:func:`line_runs`, :func:`lines_f
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
 

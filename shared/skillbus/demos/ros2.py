@@ -67,8 +67,8 @@ import struct
 import threading
 import time
 from collections import Counter
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Callable, Sequence
 
 import numpy as np
 
@@ -145,7 +145,7 @@ class Attachment:
         return struct.pack("<qqB", self.sequence_number, self.source_timestamp, GID_BYTES) + bytes(self.gid)
 
     @classmethod
-    def decode(cls, data: bytes) -> "Attachment":
+    def decode(cls, data: bytes) -> Attachment:
         """Read an attachment, current (33 bytes) or keyed (77 bytes) form; ValueError otherwise."""
         data = bytes(data)
         if len(data) == ATTACHMENT_BYTES:
@@ -159,7 +159,7 @@ class Attachment:
                          f"{ATTACHMENT_BYTES}: sequence number, source timestamp, GID length 16, GID")
 
     @classmethod
-    def _decode_keyed(cls, data: bytes) -> "Attachment":
+    def _decode_keyed(cls, data: bytes) -> Attachment:
         values: list = []
         at = 0
         for name in _KEYED_FIELDS:

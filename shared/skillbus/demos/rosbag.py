@@ -57,9 +57,10 @@ import functools
 import math
 import os
 import re
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Callable, Sequence
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -231,7 +232,7 @@ def _format_range(start: float, end: float | None) -> str:
 
 
 # ---------------------------------------------------------------------- reading
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _typestore(kind: str):
     """The standard message definitions, for bags that do not embed theirs (rosbag2 before Iron).
 
@@ -249,7 +250,7 @@ def decode_joint_state_cdr(data: bytes) -> Any:
     return _typestore("rosbag2").deserialize_cdr(data, JOINT_STATE)
 
 
-def _open(path: Path, kind: str, bag: str) -> "AnyReader":
+def _open(path: Path, kind: str, bag: str) -> AnyReader:
     from rosbags.highlevel import AnyReader
 
     try:
@@ -264,7 +265,7 @@ def _open(path: Path, kind: str, bag: str) -> "AnyReader":
     return reader
 
 
-def _decoder(reader: "AnyReader", kind: str) -> Callable[[bytes], Any]:
+def _decoder(reader: AnyReader, kind: str) -> Callable[[bytes], Any]:
     """Deserialise JointState with the bag's own definition, else with the standard one.
 
     A bag can embed definitions for some of its types only; rosbags then has none for
@@ -470,7 +471,7 @@ def rest_pieces(t: np.ndarray, q: np.ndarray, rest_speed: float = DEFAULT_REST_S
         return []
     still = np.concatenate(([False], joint_speeds(t, q) < rest_speed, [False]))
     edges = np.flatnonzero(np.diff(still.astype(np.int8)))
-    runs = [(int(s), int(e) - 1) for s, e in zip(edges[::2], edges[1::2])]  # (first, last) still sample
+    runs = [(int(s), int(e) - 1) for s, e in zip(edges[::2], edges[1::2], strict=True)]  # (first, last) still sample
     rests = [(s, e) for s, e in runs if t[e] - t[s] >= rest_duration]
     pieces = []
     start = 0

@@ -19,9 +19,9 @@ import hashlib
 import json
 import sqlite3
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Sequence
 
 import numpy as np
 
@@ -127,7 +127,7 @@ class DemoStore:
     def close(self) -> None:
         self.conn.close()
 
-    def __enter__(self) -> "DemoStore":
+    def __enter__(self) -> DemoStore:
         return self
 
     def __exit__(self, *exc) -> None:
@@ -179,7 +179,7 @@ class DemoStore:
         warnings = warnings or [()] * len(demos)
         if len(warnings) != len(demos):
             raise ValueError("one warnings list per demo expected")
-        now = _dt.datetime.now(_dt.timezone.utc).isoformat()
+        now = _dt.datetime.now(_dt.UTC).isoformat()
         ids = []
         self.conn.execute("BEGIN IMMEDIATE")
         try:
@@ -189,7 +189,7 @@ class DemoStore:
             else:
                 skill_id = row[0]
             seen: dict[str, str] = {}
-            for raw, warn in zip(demos, warnings):
+            for raw, warn in zip(demos, warnings, strict=True):
                 t = np.ascontiguousarray(raw.t, dtype="<f8")
                 q = np.ascontiguousarray(raw.q, dtype="<f8")
                 digest = _digest(t, q)
@@ -245,7 +245,7 @@ class DemoStore:
         rows = self.conn.execute(
             "SELECT s.name, COUNT(d.id) FROM skills s LEFT JOIN demos d ON d.skill_id = s.id GROUP BY s.id ORDER BY s.name"
         )
-        return {name: n for name, n in rows}
+        return dict(rows)
 
     def count(self) -> int:
         return int(self.conn.execute("SELECT COUNT(*) FROM demos").fetchone()[0])

@@ -56,7 +56,7 @@ def write_demo_file(raw: RawDemo, path: str | os.PathLike, fmt: str) -> None:
             raise demo_error(raw.source, f"cannot be written to JSON: its meta is not JSON data ({exc})") from None
     elif fmt == "csv":
         out = [f"# units: {raw.units}", ",".join(("time", *JOINT_NAMES))]
-        for t, row in zip(raw.t.tolist(), raw.q.tolist()):
+        for t, row in zip(raw.t.tolist(), raw.q.tolist(), strict=True):
             out.append(",".join(repr(x) for x in (t, *row)))
         data = ("\n".join(out) + "\n").encode()
     else:

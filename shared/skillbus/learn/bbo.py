@@ -14,7 +14,7 @@ Replay needs no roll-out and ends on the same weights and rng state, which it ch
 
 from __future__ import annotations
 
-from typing import Sequence
+from collections.abc import Sequence
 
 import numpy as np
 

@@ -13,6 +13,7 @@ stop (a leg's peak speed is above its mean); one that fails will.
 
 from __future__ import annotations
 
+import itertools
 from dataclasses import dataclass
 
 import numpy as np
@@ -119,7 +120,7 @@ def check_task(task: Task) -> TaskCheck:
             poses.append(PoseCheck(name, float(t), q, np.asarray(pos, dtype=float).reshape(3), tuple(notes)))
     limit = velocity_limits(task)
     legs = []
-    for a, b in zip(poses[:-1], poses[1:]):
+    for a, b in itertools.pairwise(poses):
         speed = np.abs(b.q - a.q) / max(b.time - a.time, 1e-9)
         worst = int(np.argmax(speed / limit))
         legs.append(LegCheck(a.name, b.name, JOINT_NAMES[worst], float(speed[worst]), float(limit[worst])))

@@ -23,8 +23,8 @@ process, or from a multi-arm job's answer, the same arms give the same bits.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Sequence
 
 import numpy as np
 
@@ -71,10 +71,8 @@ def combine(task: Task, arms: Sequence[RolloutResult]) -> RolloutResult:
     per_step = np.mean(np.stack([arms[i].cost.per_step for i in share]), axis=0)
     parts = {name: float(np.mean([arms[i].cost.parts[name] for i in share])) for name in arms[0].cost.parts}
     errors = np.stack([np.asarray(r.cost.via_point_error, dtype=float) for r in arms])
-    if u.correction == "mean":
-        correction = np.mean(errors, axis=0)
-    else:
-        correction = 0.5 * (errors.max(axis=0) + errors.min(axis=0))
+    correction = (np.mean(errors, axis=0) if u.correction == "mean"
+                  else 0.5 * (errors.max(axis=0) + errors.min(axis=0)))
     worst = max(r.cost.max_via_point_error for r in arms)
     stopped = next((arms[i].stop for i in order if arms[i].stop is not None), None)
     head = arms[order[0]]

@@ -11,9 +11,11 @@ function of (task, weights).
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import time
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Any, Callable, Protocol, Sequence
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -66,8 +68,8 @@ class InProcessEvaluator:
         if task.uncertainty is not None:  # each candidate on every arm of the ensemble
             from skillbus.learn.ensemble import ensemble_rollout
 
-            return [ensemble_rollout(task, w, keep_execution=keep) for w, keep in zip(weights, flags)]
-        return [rollout(task, w, keep_execution=keep) for w, keep in zip(weights, flags)]
+            return [ensemble_rollout(task, w, keep_execution=keep) for w, keep in zip(weights, flags, strict=True)]
+        return [rollout(task, w, keep_execution=keep) for w, keep in zip(weights, flags, strict=True)]
 
 
 @dataclass
@@ -168,7 +170,7 @@ def _stop_test(curve: Sequence[dict], params: LearnerParams) -> str | None:
     tol = params.stop_rel_change
     if tol > 0 and len(curve) > window + 1:
         recent = [c["cost"] for c in curve[-window - 1 :]]
-        if all(relative_change(a, b) < tol for a, b in zip(recent[:-1], recent[1:])):
+        if all(relative_change(a, b) < tol for a, b in itertools.pairwise(recent)):
             return "converged"
     return None
 

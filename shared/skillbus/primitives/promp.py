@@ -17,8 +17,8 @@ Conventions
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Sequence
 
 import numpy as np
 
@@ -243,7 +243,7 @@ class ProMP:
         duration: float,
         ridge: float = 1e-6,
         prior_std: float = 0.01,
-    ) -> "ProMP":
+    ) -> ProMP:
         """Learn (mu, Sigma) from M demonstrations (imitation, Sect. 2).
 
         Parameters
@@ -333,7 +333,7 @@ class ProMP:
         phi = self.basis(np.asarray(times, dtype=float))
         return np.hstack([block_basis(row, self.n_joints) for row in phi])
 
-    def condition(self, via_points: Sequence[ViaPoint]) -> "ProMP":
+    def condition(self, via_points: Sequence[ViaPoint]) -> ProMP:
         """Condition on joint-space via-points (Kalman update, Eq. 15).
 
         All via-points are stacked into one update (equal in exact arithmetic to

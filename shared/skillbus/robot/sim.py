@@ -169,7 +169,7 @@ class UR5Sim:
             pybullet.disconnect(physicsClientId=self._client)
             self._client = None
 
-    def __enter__(self) -> "UR5Sim":
+    def __enter__(self) -> UR5Sim:
         return self
 
     def __exit__(self, *exc) -> None:
@@ -284,7 +284,7 @@ class UR5Sim:
         n_sub = cfg.physics_substeps
         kp, kd = model.gains(q_t[: last + 1])
         # Per joint: (kp, kd, viscous, coulomb, effort), zipped with the state in the hot loop.
-        joint_params = list(zip(kp, kd, cfg.viscous_friction, cfg.coulomb_friction, self.effort.tolist()))
+        joint_params = list(zip(kp, kd, cfg.viscous_friction, cfg.coulomb_friction, self.effort.tolist(), strict=True))
         # The joint loop runs every physics step on the target interpolated linearly
         # within the control step (the controller's own interpolation of servoj).
         frac = (np.arange(n_sub) / n_sub)[None, :, None]  # each physics step aims where it starts
@@ -307,7 +307,8 @@ class UR5Sim:
                 tau = [
                     min(max(f + a * (x - s[0]) + b * (v - s[1]) - fv * s[1] - fc * tanh(s[1] * _COULOMB_SHARPNESS),
                             -e), e)
-                    for f, x, v, s, (a, b, fv, fc, e) in zip(ff, target, velocity, row, joint_params)
+                    # The hot loop: each has n_joints entries (joint_params zipped strict above).
+                    for f, x, v, s, (a, b, fv, fc, e) in zip(ff, target, velocity, row, joint_params)  # noqa: B905
                 ]
                 control(robot, joints, TORQUE, forces=tau, physicsClientId=c)  # applies for one physics step
                 step(physicsClientId=c)
@@ -539,7 +540,8 @@ class _ControllerModel:
     def inverse_dynamics(self, q: np.ndarray, qd: np.ndarray, qdd: np.ndarray) -> list:
         """Torques (Nm) of the model arm along (q, qd, qdd), one row of 6 per step."""
         c, robot, calc = self._client, self.robot, pybullet.calculateInverseDynamics
-        return [calc(robot, a, b, d, physicsClientId=c) for a, b, d in zip(q.tolist(), qd.tolist(), qdd.tolist())]
+        return [calc(robot, a, b, d, physicsClientId=c)
+                for a, b, d in zip(q.tolist(), qd.tolist(), qdd.tolist(), strict=True)]
 
     def _contact(self, q: np.ndarray) -> tuple[str, str] | None:
         """(reason, detail) of the arm at q touching the floor or itself, else None."""

@@ -25,9 +25,10 @@ import datetime as _dt
 import io
 import json
 import os
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -72,7 +73,7 @@ class RunFolderError(SkillbusError, ValueError):
 
 def default_run_dir(root: str | Path, task_name: str, algorithm: str, seed: int) -> Path:
     """runs/<task>_<algorithm>_s<seed>_<UTC timestamp>."""
-    stamp = _dt.datetime.now(_dt.timezone.utc).strftime("%Y%m%d-%H%M%S-%f")
+    stamp = _dt.datetime.now(_dt.UTC).strftime("%Y%m%d-%H%M%S-%f")
     return Path(root) / f"{task_name}_{algorithm}_s{seed}_{stamp}"
 
 
@@ -186,7 +187,8 @@ class RunFolder:
         atomic_write(self.path / _TASK, task_source.encode())
         self._meta = {"format": RUN_FORMAT, **meta, "status": "running"}
         self._write_meta()
-        self._curve = open(self.path / _CURVE, "w", newline="")
+        # Open for the whole run (a row per update); finish or fail closes it.
+        self._curve = open(self.path / _CURVE, "w", newline="")  # noqa: SIM115
         self._writer = csv.DictWriter(self._curve, fieldnames=CURVE_COLUMNS)
         self._writer.writeheader()
         self._curve.flush()
@@ -206,7 +208,7 @@ class RunFolder:
         self._meta = self.read_meta()
         with open(self.path / _CURVE, newline="") as f:
             rows = [r for r in csv.DictReader(f) if int(r["update"]) <= last_update]
-        self._curve = open(self.path / _CURVE, "w", newline="")
+        self._curve = open(self.path / _CURVE, "w", newline="")  # noqa: SIM115  (open for the run, as in start)
         self._writer = csv.DictWriter(self._curve, fieldnames=CURVE_COLUMNS)
         self._writer.writeheader()
         self._writer.writerows(rows)

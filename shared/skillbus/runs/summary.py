@@ -10,8 +10,8 @@ stops among all roll-outs, and wall time.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Sequence
 
 from skillbus.runs.folder import RunFolder
 
@@ -26,9 +26,8 @@ def read_summary(run: str | Path) -> dict:
     meta = folder.read_meta(finished=True)
     curve = folder.read_curve()
     tolerance = meta.get("tolerance", 1e-3)
-    reached = next((int(rollouts) for rollouts, error, stop in zip(curve["rollouts"], curve["via_point_error"],
-                                                                    curve["stop"]) if error <= tolerance and not stop),
-                   None)
+    rows = zip(curve["rollouts"], curve["via_point_error"], curve["stop"], strict=True)
+    reached = next((int(rollouts) for rollouts, error, stop in rows if error <= tolerance and not stop), None)
     return {
         "run": run.name,
         "algorithm": meta["algorithm"],

@@ -83,7 +83,7 @@ def transfer(run: str | Path, arms: int = 50, seed: int | None = None, corners: 
     reports = [_report(name, task, [r.cost.max_via_point_error for r in rs], [r.stop is not None for r in rs],
                        [r.cost.parts["smoothness"] for r in rs], reference).to_dict() for name, rs in rolled.items()]
     out = {
-        "date": _dt.datetime.now(_dt.timezone.utc).isoformat(),
+        "date": _dt.datetime.now(_dt.UTC).isoformat(),
         "uncertainty": u.to_dict(),
         "uncertainty_from": str(uncertainty_from) if uncertainty_from is not None else "the run's task",
         "seed": draw_seed,

@@ -30,9 +30,9 @@ missing viewer only means the gRPC sink drops what it cannot deliver.
 from __future__ import annotations
 
 import logging
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Sequence
 
 import numpy as np
 import rerun as rr
@@ -286,8 +286,8 @@ class RunLogger:
                 rec.log(f"{base}/via_point_error_m", rr.Scalars(float(dist.max())))
             rec.log("robot/via_reached", rr.Points3D(via_reached[ok], colors=self._color, radii=0.01,
                                                      labels=[f"{1e3 * d:.1f} mm" for d in dist]))
-            rec.log("robot/via_errors", rr.LineStrips3D([np.vstack([a, b]) for a, b in zip(via_reached[ok],
-                                                                                              via_targets[ok])],
+            rec.log("robot/via_errors", rr.LineStrips3D([np.vstack([a, b]) for a, b in
+                                                         zip(via_reached[ok], via_targets[ok], strict=True)],
                                                         colors=(220, 20, 60), radii=0.002))
         # The robot along the mean trajectory: one transform per joint every other control
         # step (62.5 Hz, smooth to the eye at half the cost).
@@ -398,11 +398,11 @@ def build_comparison(runs: Sequence[Path], out: Path) -> list[str]:
 
     metas = [RunFolder(Path(r)).read_meta() for r in runs]
     algorithms = [m["algorithm"] for m in metas]
-    labels = [a if algorithms.count(a) == 1 else f"{a}_s{m['seed']}" for a, m in zip(algorithms, metas)]
+    labels = [a if algorithms.count(a) == 1 else f"{a}_s{m['seed']}" for a, m in zip(algorithms, metas, strict=True)]
     rec = rr.RecordingStream(APP_ID, recording_id="compare-" + "-".join(Path(r).name for r in runs)[:200])
     rec.set_sinks(rr.FileSink(str(out)))
     rec.send_blueprint(blueprint(labels))
-    for run, label in zip(runs, labels):
+    for run, label in zip(runs, labels, strict=True):
         curve = RunFolder(Path(run)).read_curve()
         updates = rr.TimeColumn("update", sequence=curve["update"].astype(int))
         series = {

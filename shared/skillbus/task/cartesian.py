@@ -30,8 +30,9 @@ from __future__ import annotations
 
 import math
 import re
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -99,7 +100,7 @@ class Kinematics:
     def close(self) -> None:
         self.sim.close()
 
-    def __enter__(self) -> "Kinematics":
+    def __enter__(self) -> Kinematics:
         return self
 
     def __exit__(self, *exc) -> None:
@@ -241,7 +242,7 @@ def solve_via_point(kin: Kinematics, index: int, time: float, target: CartesianT
 
     candidates = [("ProMP mean", np.clip(mean, kin.lower, kin.upper)), *starts]
     candidates.append(("PyBullet IK", kin.pybullet_ik(p_target, R_target, np.clip(mean, kin.lower, kin.upper))))
-    bounds = list(zip(kin.lower, kin.upper))
+    bounds = list(zip(kin.lower, kin.upper, strict=True))
     best: CartesianSolution | None = None
     closest = (math.inf, None, "")
     for label, q0 in candidates:
@@ -287,7 +288,8 @@ def solve_all(task: Task, promp, demos: Sequence = ()) -> list[CartesianSolution
     """Each unsolved Cartesian via-point's solution, or the error saying why it has none."""
     out: list[CartesianSolution | CartesianError] = []
     with Kinematics(task.tool.tcp_offset) as kin:
-        for i, (v, target) in enumerate(zip(task.via_points, task.targets)):
+        # targets is () for a task without Cartesian via-points: nothing to solve.
+        for i, (v, target) in enumerate(zip(task.via_points, task.targets, strict=False)):
             if target is None or np.all(np.isfinite(v.q)):
                 continue
             mean, cov = _joint_distribution(promp, v.time)
@@ -364,7 +366,7 @@ def via_point_tool_targets(task: Task, kin: Kinematics) -> np.ndarray:
     target of a Cartesian one, the forward kinematics of a joint one's q."""
     out = np.empty((len(task.via_points), 3))
     targets = task.targets or (None,) * len(task.via_points)
-    for i, (v, t) in enumerate(zip(task.via_points, targets)):
+    for i, (v, t) in enumerate(zip(task.via_points, targets, strict=True)):
         out[i] = t.in_base_link()[0] if t is not None else kin.pose(v.q)[0]
     return out
 
@@ -399,7 +401,7 @@ def check_task_targets(task: Task, kin: Kinematics | None = None) -> list[str]:
         with Kinematics(task.tool.tcp_offset) as own:
             return check_task_targets(task, own)
     problems = []
-    for i, (v, t) in enumerate(zip(task.via_points, task.targets)):
+    for i, (v, t) in enumerate(zip(task.via_points, task.targets, strict=False)):  # () without Cartesian ones
         if t is None or not np.all(np.isfinite(v.q)):
             continue
         p_target, R_target = t.in_base_link()

@@ -27,8 +27,8 @@ to the nearest step instead would shift the via-point by up to half a step (4 ms
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Sequence
 
 import numpy as np
 

@@ -178,7 +178,7 @@ class Task:
             "skill": {**asdict(self.skill), "start": list(self.skill.start), "goal": list(self.skill.goal)},
             "promp": asdict(self.promp),
             "via_points": [_via_point_dict(v, t) for v, t in zip(self.via_points, self.targets or
-                                                                  (None,) * len(self.via_points))],
+                                                                  (None,) * len(self.via_points), strict=True)],
             "cost": asdict(self.cost),
             "sim": self.sim.to_dict(),
             "learner": self.learner.to_dict(),
@@ -453,7 +453,7 @@ def _build(data: dict, text: str, profile_override: str | None = None) -> Task:
     if promp.prior_std < 0:
         _fail(f"promp.prior_std is {promp.prior_std}, expected >= 0 (rad)")
 
-    cost = _typed_section(data, "cost", CostWeights, {k: _number for k in ("accel", "via_point", "terminal")})
+    cost = _typed_section(data, "cost", CostWeights, dict.fromkeys(("accel", "via_point", "terminal"), _number))
     sim = _sim_section(data.get("sim", {}), profile_override)
     if duration * sim.control_rate > MAX_CONTROL_STEPS:
         _fail(f"skill.duration {duration:g} s at sim.control_rate {sim.control_rate:g} Hz makes "

@@ -21,6 +21,7 @@ it exits first or the timeout passes. Nothing is read from the logs to decide re
 
 from __future__ import annotations
 
+import contextlib
 import os
 import signal
 import socket
@@ -28,8 +29,9 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 from skillbus.bus.ready import read_ready_file
 from skillbus.errors import SkillbusError
@@ -102,17 +104,13 @@ def stop_processes(procs: Sequence[subprocess.Popen], timeout: float = 10.0) -> 
     seconds in all, SIGKILL to every group (whatever is left of it) and reap."""
     for proc in reversed(procs):
         if proc.returncode is None and not _exited(proc, 0.0):
-            try:
+            with contextlib.suppress(ProcessLookupError):
                 os.killpg(proc.pid, signal.SIGTERM)
-            except ProcessLookupError:
-                pass
     deadline = time.monotonic() + timeout
     for proc in procs:
         _exited(proc, deadline)
-        try:  # whatever is left of the group, children included
+        with contextlib.suppress(ProcessLookupError):  # whatever is left of the group, children included
             os.killpg(proc.pid, signal.SIGKILL)
-        except ProcessLookupError:
-            pass
         proc.wait()
 
 

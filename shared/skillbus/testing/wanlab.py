@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import argparse
 import collections
+import contextlib
 import fcntl
 import os
 import random
@@ -147,7 +148,7 @@ class Wan:
         self._links.clear()
         self.hosts.clear()
 
-    def __enter__(self) -> "Wan":
+    def __enter__(self) -> Wan:
         return self
 
     def __exit__(self, *exc) -> None:
@@ -163,7 +164,7 @@ def _readline(proc: subprocess.Popen, timeout: float) -> str:
 
 def _free_subnet() -> int:
     used = subprocess.run(["ip", "-o", "-4", "addr", "show"], capture_output=True, text=True).stdout
-    taken = {name for name in os.listdir("/run/netns")} if os.path.isdir("/run/netns") else set()
+    taken = set(os.listdir("/run/netns")) if os.path.isdir("/run/netns") else set()
     for k in range(256):
         if f" {_SUBNET}.{k}." not in used and not any(n.endswith(f"-{k}") and n.startswith("sbwan") for n in taken):
             return k
@@ -207,10 +208,8 @@ def _delay_line(a: int, b: int, one_way: float, loss: float, seed: int, stop) ->
             queues[other[fd]].append((now + one_way, frame))
         for fd, queue in queues.items():
             while queue and queue[0][0] <= now:
-                try:
+                with contextlib.suppress(OSError):  # the far side went down while closing: drop, as a wire would
                     os.write(fd, queue.popleft()[1])
-                except OSError:  # the far side went down while closing: drop, as a wire would
-                    pass
 
 
 def _run_link(namespace: str, k: int, rtt: float, loss: float, seed: int) -> int:

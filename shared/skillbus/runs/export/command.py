@@ -116,7 +116,7 @@ def run_command(args: argparse.Namespace) -> int:
              if getattr(args, name, None) is not None}
     servo = simulated_servo(args.run) if args.format in ("urscript", "ur-rtde") else None
     if servo is not None:
-        for name, value in zip(("rate", "lookahead", "gain"), servo):
+        for name, value in zip(("rate", "lookahead", "gain"), servo, strict=True):
             given.setdefault(name, value)
     options = ExportOptions(format=args.format, best=bool(args.best), **given)
     result = export_run(args.run, args.out, options)

@@ -12,6 +12,6 @@ __all__ = ["render_csv"]
 def render_csv(traj: SkillTrajectory, opts: ExportOptions) -> str:
     """time (s), then the six joint positions (rad) in JOINT_NAMES order, one row per sample."""
     rows = [",".join(("time", *JOINT_NAMES))]
-    for t, row in zip(traj.t.tolist(), traj.q_text):
+    for t, row in zip(traj.t.tolist(), traj.q_text, strict=True):
         rows.append(",".join((repr(round(t, 9)), *row.tolist())))
     return "\n".join(rows) + "\n"
