@@ -9,6 +9,11 @@ repos:
         language: system
         pass_filenames: false
         types: [python]
+      - id: typos
+        name: typos (make lint)
+        entry: .venv/bin/typos shared services tests benchmarks docs deploy README.md tasks
+        language: system
+        pass_filenames: false
       - id: mypy
         name: mypy (make lint)
         entry: .venv/bin/mypy

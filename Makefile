@@ -53,6 +53,7 @@ test-fast: lint
 
 lint: $(STAMP)
 	$(BIN)/ruff check shared services tests benchmarks
+	$(BIN)/typos shared services tests benchmarks docs deploy README.md tasks
 	$(BIN)/mypy
 	$(BIN)/lint-imports
 

@@ -84,7 +84,7 @@ assert p.is_file(), p'
 # the bindings, which stay), never runs CMA-ES, shows no progress bar, reads no ROS bag.
 # --build-arg WORKER_RERUN=no drops Rerun altogether (its bindings and pyarrow, 400 MB):
 # then the worker's --rerun-connect is not available. What the worker loses is first
-# copied to /learner-only (every file of those packages' RECORDs, the viewer binary), for
+# copied to /learner-only (every file in those packages' RECORD files, the viewer binary), for
 # the full image: so the full image is the worker's package layer plus that, and neither
 # final stage needs the network.
 FROM deps AS worker-deps
