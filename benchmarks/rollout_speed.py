@@ -224,8 +224,8 @@ def main(argv: list[str] | None = None) -> int:
     q_cmd, qd_cmd, _ = commanded_trajectory(task, weights)
     start = np.array(task.skill.start)
     ours_sim = simulator(task.sim)  # the cached simulator rollout() uses
-    # What execute() sent as velocity targets before dd0995d: qd_cmd, or zeros without
-    # feed-forward (it now sends none without feed-forward; PyBullet's default is 0).
+    # The bare loops' velocity targets: qd_cmd, or zeros without feed-forward (execute()
+    # then sends none, and PyBullet's default is 0: the same physics).
     qd_sent = qd_cmd if task.sim.velocity_feedforward else np.zeros_like(qd_cmd)
     bare_sim, bare, bare_lists, bare_numpy, stepping = make_bare(task, q_cmd, qd_sent)
 

@@ -123,7 +123,7 @@ CMD ["worker", "--help"]
 # The worker image's packages (the very same layer: pulled once for both images), then
 # what only the full image has: the learner-only packages and the Rerun viewer binary.
 # The check: every pinned package is there at its version (the set that passed deps'
-# pip check, less jrl-cmakemodules, which pip check would now miss).
+# pip check, less jrl-cmakemodules, which deps removes after that check).
 FROM base AS full
 COPY --from=worker-deps /opt/skillbus /opt/skillbus
 COPY --from=worker-deps /learner-only/ /

@@ -26,7 +26,7 @@ mirror=${MIRROR:-http://deb.debian.org/debian}
 image=${IMAGE:-skillbus-base:bookworm}
 command -v debootstrap >/dev/null || { echo "base-image.sh: needs debootstrap (apt-get install debootstrap)" >&2; exit 1; }
 if [ -n "${EXTRA_CA:-}" ]; then
-  echo "base-image.sh: EXTRA_CA is no longer built into the base image (it would be trusted at run time);" \
+  echo "base-image.sh: EXTRA_CA is not built into the base image (it would be trusted at run time);" \
        "give it to the build: SKILLBUS_EXTRA_CA=$EXTRA_CA deploy/compose.sh build" >&2
   exit 1
 fi

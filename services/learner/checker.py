@@ -54,8 +54,8 @@ __all__ = ["CHECKER_NICE", "ReferenceChecker", "RemoteChecker", "CheckerHello", 
 #: How much the checker process yields to workers on the learner's machine (os.nice).
 #: A held result waits for its check at the end of a batch, when the workers wait for
 #: the next one, so the check gets a core then; while the workers run it takes a small
-#: share (about a tenth of a core at 10), not a third of the machine. The difference was
-#: within this machine's noise in benchmarks/bus_learning.py (2026-12-18).
+#: share (about a tenth of a core at 10), not a third of the machine. In
+#: benchmarks/bus_learning.py the difference is within this machine's noise.
 CHECKER_NICE = 10
 
 log = logging.getLogger("skillbus.learner")

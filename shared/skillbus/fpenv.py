@@ -1,7 +1,7 @@
 """The same floating point on every x86-64 machine: pinned BLAS kernels and numpy SIMD.
 
 A roll-out of the ideal UR5 is chaotic at the last bit: weights changed by one part in
-1e15 change its smoothness cost by 6 % (measured, 2026-12-17). NumPy and OpenBLAS pick
+1e15 change its smoothness cost by 6 % (measured). NumPy and OpenBLAS pick
 their kernels by CPU at run time (OpenBLAS per core type, NumPy's dispatch up to AVX-512
 on x86-64-v4 machines), and different kernels sum in different orders: the ProMP fit and
 the commanded trajectory then differ in their last bits, and so does everything after.

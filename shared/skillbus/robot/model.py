@@ -139,9 +139,8 @@ def model_dir() -> Path:
     """This user's folder of generated model files (``<tmp>/skillbus-<uid>``, mode 0700).
 
     The files in it are named by their content's hash, so every process of one install
-    shares one file per model and none is left behind per process (before 2026-12-17 each
-    process wrote its own temporary URDF and never removed it: a worker machine's /tmp
-    collected one per start).
+    shares one file per model and none is left behind per process (a temporary URDF per
+    process would leave one in a worker machine's /tmp at every start).
     """
     uid = os.getuid() if hasattr(os, "getuid") else 0
     path = Path(tempfile.gettempdir()) / f"skillbus-{uid}"

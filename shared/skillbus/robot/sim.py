@@ -24,7 +24,7 @@ import numpy as np
 
 def _quiet_import_pybullet():
     """Import pybullet without the "pybullet build time" line its C extension writes to
-    stderr at import (to every terminal of every skillbus command, before v0.2): file
+    stderr at import (it would reach the terminal of every skillbus command): file
     descriptor 2 points at /dev/null for the import only. Errors are exceptions, not
     lost."""
     import os
@@ -521,8 +521,8 @@ class _ControllerModel:
         Scaled per joint by the smallest inertia the joint feels along the path (sampled
         at ``samples`` poses), 1 / (M^-1)_jj, the inertia with the other joints free
         (<= M_jj): the explicit loop is then stable wherever the arm goes. Scaling by
-        M_jj, or by the inertia at the start only, made it chatter at 250 Hz once the
-        arm came to rest where it feels less inertia.
+        M_jj, or by the inertia at the start only, makes it chatter at 250 Hz once the
+        arm comes to rest where it feels less inertia.
 
         Parameters
         ----------
