@@ -119,7 +119,7 @@ def make_bare(task, q_cmd: np.ndarray, qd_sent: np.ndarray):
     restore = pybullet.restoreState
     reset_joint = pybullet.resetJointState
     POSITION = pybullet.POSITION_CONTROL
-    pairs = list(zip(joints, start))
+    pairs = list(zip(joints, start, strict=True))
 
     def reset() -> None:
         restore(saved, physicsClientId=c)
@@ -224,8 +224,8 @@ def main(argv: list[str] | None = None) -> int:
     q_cmd, qd_cmd, _ = commanded_trajectory(task, weights)
     start = np.array(task.skill.start)
     ours_sim = simulator(task.sim)  # the cached simulator rollout() uses
-    # What execute() sent as velocity targets before dd0995d: qd_cmd, or zeros without
-    # feed-forward (it now sends none without feed-forward; PyBullet's default is 0).
+    # The bare loops' velocity targets: qd_cmd, or zeros without feed-forward (execute()
+    # then sends none, and PyBullet's default is 0: the same physics).
     qd_sent = qd_cmd if task.sim.velocity_feedforward else np.zeros_like(qd_cmd)
     bare_sim, bare, bare_lists, bare_numpy, stepping = make_bare(task, q_cmd, qd_sent)
 
@@ -275,7 +275,7 @@ def main(argv: list[str] | None = None) -> int:
     ratio_of_medians = stats["rollout"]["median_ms"] / stats["bare"]["median_ms"]
     result = {
         "command": ".venv/bin/python benchmarks/rollout_speed.py " + " ".join(argv or sys.argv[1:]),
-        "date_utc": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
+        "date_utc": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
         "machine": machine,
         "pinned_cpu": cpu,
         "task": task.name,

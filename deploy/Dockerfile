@@ -84,7 +84,7 @@ assert p.is_file(), p'
 # the bindings, which stay), never runs CMA-ES, shows no progress bar, reads no ROS bag.
 # --build-arg WORKER_RERUN=no drops Rerun altogether (its bindings and pyarrow, 400 MB):
 # then the worker's --rerun-connect is not available. What the worker loses is first
-# copied to /learner-only (every file of those packages' RECORDs, the viewer binary), for
+# copied to /learner-only (every file in those packages' RECORD files, the viewer binary), for
 # the full image: so the full image is the worker's package layer plus that, and neither
 # final stage needs the network.
 FROM deps AS worker-deps
@@ -123,7 +123,7 @@ CMD ["worker", "--help"]
 # The worker image's packages (the very same layer: pulled once for both images), then
 # what only the full image has: the learner-only packages and the Rerun viewer binary.
 # The check: every pinned package is there at its version (the set that passed deps'
-# pip check, less jrl-cmakemodules, which pip check would now miss).
+# pip check, less jrl-cmakemodules, which deps removes after that check).
 FROM base AS full
 COPY --from=worker-deps /opt/skillbus /opt/skillbus
 COPY --from=worker-deps /learner-only/ /

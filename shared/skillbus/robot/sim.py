@@ -24,7 +24,7 @@ import numpy as np
 
 def _quiet_import_pybullet():
     """Import pybullet without the "pybullet build time" line its C extension writes to
-    stderr at import (to every terminal of every skillbus command, before v0.2): file
+    stderr at import (it would reach the terminal of every skillbus command): file
     descriptor 2 points at /dev/null for the import only. Errors are exceptions, not
     lost."""
     import os
@@ -169,7 +169,7 @@ class UR5Sim:
             pybullet.disconnect(physicsClientId=self._client)
             self._client = None
 
-    def __enter__(self) -> "UR5Sim":
+    def __enter__(self) -> UR5Sim:
         return self
 
     def __exit__(self, *exc) -> None:
@@ -284,7 +284,7 @@ class UR5Sim:
         n_sub = cfg.physics_substeps
         kp, kd = model.gains(q_t[: last + 1])
         # Per joint: (kp, kd, viscous, coulomb, effort), zipped with the state in the hot loop.
-        joint_params = list(zip(kp, kd, cfg.viscous_friction, cfg.coulomb_friction, self.effort.tolist()))
+        joint_params = list(zip(kp, kd, cfg.viscous_friction, cfg.coulomb_friction, self.effort.tolist(), strict=True))
         # The joint loop runs every physics step on the target interpolated linearly
         # within the control step (the controller's own interpolation of servoj).
         frac = (np.arange(n_sub) / n_sub)[None, :, None]  # each physics step aims where it starts
@@ -307,7 +307,8 @@ class UR5Sim:
                 tau = [
                     min(max(f + a * (x - s[0]) + b * (v - s[1]) - fv * s[1] - fc * tanh(s[1] * _COULOMB_SHARPNESS),
                             -e), e)
-                    for f, x, v, s, (a, b, fv, fc, e) in zip(ff, target, velocity, row, joint_params)
+                    # The hot loop: each has n_joints entries (joint_params zipped strict above).
+                    for f, x, v, s, (a, b, fv, fc, e) in zip(ff, target, velocity, row, joint_params)  # noqa: B905
                 ]
                 control(robot, joints, TORQUE, forces=tau, physicsClientId=c)  # applies for one physics step
                 step(physicsClientId=c)
@@ -520,8 +521,8 @@ class _ControllerModel:
         Scaled per joint by the smallest inertia the joint feels along the path (sampled
         at ``samples`` poses), 1 / (M^-1)_jj, the inertia with the other joints free
         (<= M_jj): the explicit loop is then stable wherever the arm goes. Scaling by
-        M_jj, or by the inertia at the start only, made it chatter at 250 Hz once the
-        arm came to rest where it feels less inertia.
+        M_jj, or by the inertia at the start only, makes it chatter at 250 Hz once the
+        arm comes to rest where it feels less inertia.
 
         Parameters
         ----------
@@ -539,7 +540,8 @@ class _ControllerModel:
     def inverse_dynamics(self, q: np.ndarray, qd: np.ndarray, qdd: np.ndarray) -> list:
         """Torques (Nm) of the model arm along (q, qd, qdd), one row of 6 per step."""
         c, robot, calc = self._client, self.robot, pybullet.calculateInverseDynamics
-        return [calc(robot, a, b, d, physicsClientId=c) for a, b, d in zip(q.tolist(), qd.tolist(), qdd.tolist())]
+        return [calc(robot, a, b, d, physicsClientId=c)
+                for a, b, d in zip(q.tolist(), qd.tolist(), qdd.tolist(), strict=True)]
 
     def _contact(self, q: np.ndarray) -> tuple[str, str] | None:
         """(reason, detail) of the arm at q touching the floor or itself, else None."""
