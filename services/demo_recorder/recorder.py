@@ -90,7 +90,7 @@ class _Recorder:
         ids = self.store.add(msg.skill, raws, warnings, allow_duplicate=msg.allow_duplicate)
         log.info("stored %d demonstration(s) of skill %s: ids %s", len(ids), msg.skill, ids)
         # Every warning names its demo already ("demo 'rec_01.csv' ...").
-        flat = [w if w.startswith(f"demo '{r.source}'") else f"{r.source}: {w}" for r, ws in zip(raws, warnings)
+        flat = [w if w.startswith(f"demo '{r.source}'") else f"{r.source}: {w}" for r, ws in zip(raws, warnings, strict=True)
                 for w in ws]
         return DemoReply(ok=True, ids=tuple(ids), warnings=tuple(flat))
 

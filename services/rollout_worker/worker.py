@@ -34,9 +34,10 @@ import threading
 import time
 import uuid
 from collections import OrderedDict
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, assert_never
+from typing import assert_never
 
 from skillbus.bus.ready import ReadyFile, add_ready_file_arg
 from skillbus.bus.rollout_wire import to_message
