@@ -115,8 +115,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--no-backups", action="store_true", help="the bus without backup tasks")
     args = parser.parse_args(argv)
 
+    from skillbus.bus.rollout_messages import Status
     from skillbus.bus.transport import TransportConfig, open_session
-    from skillbus.bus.wire import Status
     from skillbus.learn.loop import InProcessEvaluator, learn, task_demos
     from skillbus.task.spec import load_task
     from skillbus_learner.bus import BusConfig, BusEvaluator

@@ -112,8 +112,8 @@ from pathlib import Path
 import msgpack
 import numpy as np
 
+from skillbus.bus.rollout_messages import Status
 from skillbus.bus.transport import TransportConfig, keys, open_session
-from skillbus.bus.wire import Status
 from skillbus.learn.loop import InProcessEvaluator, imitate, task_demos
 from skillbus.learn.rollout import rollout
 from skillbus.task.spec import Task, load_task, parse_task

@@ -57,8 +57,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--batch", type=int, default=100)
     args = parser.parse_args(argv)
 
+    from skillbus.bus.rollout_messages import Status
     from skillbus.bus.transport import TransportConfig, open_session
-    from skillbus.bus.wire import Status
     from skillbus.learn.rollout import rollout
     from skillbus.task.spec import load_task, parse_task
     from skillbus_learner.bus import BusConfig, BusEvaluator

@@ -70,8 +70,8 @@ class Counting:
 
 
 def run_scenario(spec: str, hosts: dict, task, demos, updates: int, tmp: Path, tag: str) -> dict:
+    from skillbus.bus.rollout_messages import Status
     from skillbus.bus.transport import TransportConfig, open_session
-    from skillbus.bus.wire import Status
     from skillbus.learn.loop import learn
     from skillbus_learner.bus import BusConfig, BusEvaluator
 

@@ -93,8 +93,8 @@ def test_each_evaluator_keys_its_spot_checks_with_a_secret_and_stops_its_checker
     it): two evaluators of one run draw different keys. And an evaluator's checker process
     lives exactly as long as it does; with checks off it still gives the run its numeric
     class and corroborates error results, but builds no simulator before it is asked."""
+    from skillbus.bus.rollout_messages import Status
     from skillbus.bus.transport import TransportConfig, open_session
-    from skillbus.bus.wire import Status
     from skillbus_learner.bus import BusConfig, BusEvaluator
 
     endpoint = services.router()

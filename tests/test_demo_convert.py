@@ -15,9 +15,11 @@ import msgpack
 import numpy as np
 import pytest
 
-from skillbus.bus import wire as messages
+from skillbus.bus import demo_messages
+from skillbus.bus.demo_messages import DemoItem, DemoReply, DemoUpload
 from skillbus.bus.demo_wire import demo_from_raw, item_from_raw, item_from_stored, raw_from_demo, raw_from_item
-from skillbus.bus.wire import DemoItem, DemoReply, DemoUpload, MessageError, decode, encode, pack_array
+from skillbus.bus.schema import MessageError, pack_array
+from skillbus.bus.wire import decode, encode
 from skillbus.demos import files as demo_io
 from skillbus.demos import formats as demos
 from skillbus.demos.files import DemoError, RawDemo, check_demo, line_runs, read_demo_file, write_demo_file
@@ -282,12 +284,12 @@ def test_n_samples_and_duration_on_the_wire_are_checked():
 # ----------------------------------------------------------------- boundaries
 def test_units_and_formats_are_defined_once():
     assert demo_io.UNITS is demos.UNITS and demo_io.RAW_FORMATS is demos.RAW_FORMATS
-    assert messages._UNITS is demos.UNITS and messages._DEMO_FORMATS is demos.RAW_FORMATS
+    assert demo_messages._UNITS is demos.UNITS and demo_messages._DEMO_FORMATS is demos.RAW_FORMATS
 
 
 def test_only_messages_and_demo_convert_build_demo_items():
     """The other modules convert through skillbus.bus.demo_wire (the tests may build items)."""
-    allowed = {ROOT / "shared/skillbus/bus/wire.py", ROOT / "shared/skillbus/bus/demo_wire.py"}
+    allowed = {ROOT / "shared/skillbus/bus/demo_messages.py", ROOT / "shared/skillbus/bus/demo_wire.py"}
     builders = [path.relative_to(ROOT) for folder in ("shared", "services") for path in (ROOT / folder).rglob("*.py")
                 if path not in allowed and re.search(r"\bDemoItem\(", path.read_text())]
     assert builders == []

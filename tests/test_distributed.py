@@ -17,9 +17,10 @@ import msgpack
 import numpy as np
 import pytest
 
+from skillbus.bus.rollout_messages import Job, Result, TaskBlob
 from skillbus.bus.status import collect_status, format_status
 from skillbus.bus.transport import TransportConfig, keys, open_session, put, serve_queries, subscribe_to_queue
-from skillbus.bus.wire import Job, Result, TaskBlob, decode, encode
+from skillbus.bus.wire import decode, encode
 from skillbus.learn.loop import learn, task_demos
 from skillbus.learn.rollout import rollout
 from skillbus.runs.folder import read_curve, read_run

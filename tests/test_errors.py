@@ -29,7 +29,7 @@ TASK = ROOT / "tasks" / "paper_5_1.toml"
 ERRORS = [
     ("skillbus.errors", "UsageError", ValueError),
     ("skillbus.errors", "BusError", RuntimeError),
-    ("skillbus.bus.wire", "MessageError", ValueError),
+    ("skillbus.bus.schema", "MessageError", ValueError),
     ("skillbus.task.spec", "TaskError", ValueError),
     ("skillbus.task.cartesian", "CartesianError", ValueError),
     ("skillbus.runs.export", "ExportError", ValueError),
@@ -156,8 +156,9 @@ class _Session:
 
 
 def test_the_worker_logs_a_failed_job_in_one_line_and_its_traceback_at_debug(caplog):
+    from skillbus.bus.rollout_messages import Job, Result
     from skillbus.bus.transport import TransportConfig
-    from skillbus.bus.wire import Job, Result, decode, encode
+    from skillbus.bus.wire import decode, encode
     from skillbus.task.spec import TaskError
     from skillbus_worker.worker import WorkerConfig, _Worker
 

@@ -53,8 +53,11 @@ from hypothesis import HealthCheck, assume, currently_in_test_context, event, ex
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
-from skillbus.bus import wire as M
-from skillbus.bus.wire import MessageError
+from skillbus.bus import demo_messages, schema
+from skillbus.bus import wire as codec
+from skillbus.bus.demo_messages import DemoItem, DemoQuery, DemoReply, DemoUpload, JointState, StreamStop
+from skillbus.bus.rollout_messages import EXECUTION_FIELDS, STATUS_STATES, Credit, Job, Result, Status, TaskBlob
+from skillbus.bus.schema import MessageError, pack_array, unpack_array
 from skillbus.demos.files import DemoError, RawDemo, check_demo, read_demo_file, write_demo_file
 from skillbus.robot.model import JOINT_NAMES, joint_limits
 from skillbus.task.spec import Task, TaskError, parse_task
@@ -121,12 +124,12 @@ def decode_contract(data: bytes, expected=None):
     """decode() returns a message or raises MessageError; anything else propagates."""
     with bounded("messages.decode"):
         try:
-            msg = M.decode(data, expected)
+            msg = codec.decode(data, expected)
         except MessageError:
             note_outcome("decode: MessageError")
             return None
     note_outcome("decode: accepted")
-    assert type(msg) in M._TYPES.values()
+    assert type(msg) in codec._TYPES.values()
     return msg
 
 
@@ -136,7 +139,7 @@ def packb(obj) -> bytes:
 
 def wire_of(msg) -> dict:
     """The msgpack map of a message, as a receiver sees it."""
-    return msgpack.unpackb(M.encode(msg), raw=False)
+    return msgpack.unpackb(codec.encode(msg), raw=False)
 
 
 # ---- random msgpack data
@@ -178,9 +181,9 @@ def _rows(n_max: int, elements=FINITE):
     return st.integers(0, n_max).flatmap(lambda n: f8_arrays((n, 6), elements))
 
 
-credits = st.builds(M.Credit, worker_id=IDS, slots=st.integers(0, 1024))
+credits = st.builds(Credit, worker_id=IDS, slots=st.integers(0, 1024))
 jobs = st.builds(
-    M.Job,
+    Job,
     run_id=IDS,
     batch=COUNT,
     index=st.integers(0, 1_000_000),
@@ -194,11 +197,11 @@ jobs = st.builds(
 @st.composite
 def executions(draw):
     n = draw(st.integers(0, 5))
-    return {k: draw(f8_arrays((n,) if k == "t" else (n, 6))) for k in M.EXECUTION_FIELDS}
+    return {k: draw(f8_arrays((n,) if k == "t" else (n, 6))) for k in EXECUTION_FIELDS}
 
 
 results = st.builds(
-    M.Result,
+    Result,
     run_id=IDS,
     batch=COUNT,
     index=st.integers(0, 1_000_000),
@@ -213,14 +216,14 @@ results = st.builds(
     rollout_seconds=FINITE,
     execution=st.none() | executions(),
 )
-task_blobs = st.builds(M.TaskBlob, digest=DIGESTS, source=st.text(max_size=200))
+task_blobs = st.builds(TaskBlob, digest=DIGESTS, source=st.text(max_size=200))
 statuses = st.builds(
-    M.Status,
+    Status,
     run_id=IDS,
     task=TEXT,
     algorithm=TEXT,
     seed=COUNT,
-    state=st.sampled_from(M.STATUS_STATES),
+    state=st.sampled_from(STATUS_STATES),
     update=COUNT,
     max_updates=COUNT,
     cost=st.floats(),  # documented: may be NaN or inf
@@ -239,10 +242,10 @@ statuses = st.builds(
 @st.composite
 def demo_items(draw):
     n = draw(st.integers(0, 8))
-    return M.DemoItem(
+    return DemoItem(
         source=draw(TEXT),
-        fmt=draw(st.sampled_from(M._DEMO_FORMATS)),
-        units=draw(st.sampled_from(M._UNITS)),
+        fmt=draw(st.sampled_from(demo_messages._DEMO_FORMATS)),
+        units=draw(st.sampled_from(demo_messages._UNITS)),
         t=draw(f8_arrays((n,), st.floats())),  # samples as recorded: NaN allowed on the wire
         q=draw(f8_arrays((n, 6), st.floats())),
         meta_json=draw(TEXT),
@@ -253,12 +256,12 @@ def demo_items(draw):
     )
 
 
-demo_uploads = st.builds(M.DemoUpload, skill=SKILLS, demos=st.lists(demo_items(), max_size=2).map(tuple))
+demo_uploads = st.builds(DemoUpload, skill=SKILLS, demos=st.lists(demo_items(), max_size=2).map(tuple))
 demo_queries = st.builds(
-    M.DemoQuery, skill=st.just("") | SKILLS, ids=st.lists(st.integers(1, 2**63), max_size=6).map(tuple)
+    DemoQuery, skill=st.just("") | SKILLS, ids=st.lists(st.integers(1, 2**63), max_size=6).map(tuple)
 )
 demo_replies = st.builds(
-    M.DemoReply,
+    DemoReply,
     ok=st.booleans(),
     error=TEXT,
     ids=st.lists(st.integers(-(2**63), 2**64 - 1), max_size=6).map(tuple),
@@ -266,8 +269,8 @@ demo_replies = st.builds(
     demos=st.lists(demo_items(), max_size=2).map(tuple),
     skills=st.dictionaries(TEXT, st.integers(-(2**63), 2**64 - 1), max_size=4),
 )
-joint_states = st.builds(M.JointState, t=FINITE, q=st.tuples(*[FINITE] * 6))
-stream_stops = st.builds(M.StreamStop)
+joint_states = st.builds(JointState, t=FINITE, q=st.tuples(*[FINITE] * 6))
+stream_stops = st.builds(StreamStop)
 
 VALID_MESSAGES = st.one_of(
     credits, jobs, results, task_blobs, statuses, demo_uploads, demo_queries, demo_replies, joint_states,
@@ -292,7 +295,7 @@ def _at_path(obj, path):
 # ---- properties
 @fuzz(400)
 @given(data=st.one_of(st.binary(max_size=4096), st.binary(min_size=1024, max_size=4096)),
-       expected=st.none() | st.sampled_from(list(M._TYPES.values())))
+       expected=st.none() | st.sampled_from(list(codec._TYPES.values())))
 def test_decode_random_bytes(data, expected):
     decode_contract(data, expected)
 
@@ -312,20 +315,20 @@ def test_decode_bytes_like_or_refused(data):
 @given(msg=VALID_MESSAGES)
 def test_decode_round_trip_every_type(msg):
     """decode(encode(m)) is an m of the same type, re-encoding it gives the same bytes."""
-    data = M.encode(msg)
+    data = codec.encode(msg)
     out = decode_contract(data)
     assert type(out) is type(msg)
-    assert M.encode(out) == data
+    assert codec.encode(out) == data
     assert type(decode_contract(data, expected=type(msg))) is type(msg)
-    others = tuple(c for c in M._TYPES.values() if c is not type(msg))
+    others = tuple(c for c in codec._TYPES.values() if c is not type(msg))
     assert decode_contract(data, expected=others) is None
 
 
 @fuzz(300)
 @given(job=jobs)
 def test_job_round_trip(job):
-    out = M.decode(M.encode(job), expected=M.Job)
-    for f in fields(M.Job):
+    out = codec.decode(codec.encode(job), expected=Job)
+    for f in fields(Job):
         a, b = getattr(job, f.name), getattr(out, f.name)
         if isinstance(a, np.ndarray):
             assert b.dtype == np.float64 and np.array_equal(a, b)
@@ -336,7 +339,7 @@ def test_job_round_trip(job):
 @fuzz(300)
 @given(state=joint_states)
 def test_joint_state_round_trip(state):
-    out = M.decode(M.encode(state), expected=M.JointState)
+    out = codec.decode(codec.encode(state), expected=JointState)
     assert out.t == state.t and out.q == state.q and np.array_equal(np.array(out.q), np.array(state.q))
 
 
@@ -344,7 +347,7 @@ def test_joint_state_round_trip(state):
 @given(msg=VALID_MESSAGES, data=st.data())
 def test_decode_truncated_and_extended_messages(msg, data):
     """Every proper prefix of a valid message, and the message with bytes appended, is refused."""
-    encoded = M.encode(msg)
+    encoded = codec.encode(msg)
     cuts = range(len(encoded)) if len(encoded) <= 2048 else data.draw(
         st.lists(st.integers(0, len(encoded) - 1), min_size=1, max_size=200)
     )
@@ -361,10 +364,10 @@ def test_decode_random_msgpack_structures(value):
 
 
 @fuzz(300)
-@given(kind=st.sampled_from(sorted(M._TYPES)), version=st.one_of(st.just(1), MP_SCALARS), data=st.data())
+@given(kind=st.sampled_from(sorted(codec._TYPES)), version=st.one_of(st.just(1), MP_SCALARS), data=st.data())
 def test_decode_random_envelopes(kind, version, data):
     """Maps with a plausible v / type and random values for (some of) the type's fields."""
-    names = [f.name for f in fields(M._TYPES[kind])]
+    names = [f.name for f in fields(codec._TYPES[kind])]
     body = data.draw(st.dictionaries(st.sampled_from(names) if names else st.nothing(),
                                      st.one_of(MP_VALUES, deep_values()), max_size=len(names)))
     body.update({"v": version, "type": kind})
@@ -428,8 +431,8 @@ _ARRAY_FIELDS = [
     (results, ("via_point_error",), 2),
     (results.filter(lambda r: r.execution is not None), ("execution", "t"), 1),
     (results.filter(lambda r: r.execution is not None), ("execution", "q"), 2),
-    (st.builds(M.DemoUpload, skill=SKILLS, demos=st.tuples(demo_items())), ("demos", 0, "t"), 1),
-    (st.builds(M.DemoUpload, skill=SKILLS, demos=st.tuples(demo_items())), ("demos", 0, "q"), 2),
+    (st.builds(DemoUpload, skill=SKILLS, demos=st.tuples(demo_items())), ("demos", 0, "t"), 1),
+    (st.builds(DemoUpload, skill=SKILLS, demos=st.tuples(demo_items())), ("demos", 0, "q"), 2),
 ]
 HUGE = st.sampled_from([10**9, 2**31, 2**32, 2**53, 2**60, 2**62, 2**63 - 1, 2**63, 2**64 - 1])
 DIMS = st.one_of(st.integers(0, 12), HUGE, st.integers(-(2**63), -1), st.booleans(), st.floats(),
@@ -479,7 +482,7 @@ def test_decode_huge_declared_shape_is_refused_without_allocating(case, data):
     strategy, path, ndim = _ARRAY_FIELDS[case]
     wire = wire_of(data.draw(strategy))
     shape = data.draw(st.lists(st.integers(1, 2**64 - 1), min_size=ndim, max_size=ndim)
-                      .filter(lambda s: math.prod(s) > 6 * M.LIMITS.max_demo_samples))
+                      .filter(lambda s: math.prod(s) > 6 * schema.LIMITS.max_demo_samples))
     if data.draw(st.booleans()):
         shape = [10**9] * ndim
     _at_path(wire, path[:-1])[path[-1]] = {"dtype": "<f8", "shape": shape, "data": data.draw(st.binary(max_size=64))}
@@ -503,8 +506,8 @@ NONFINITE = st.sampled_from([math.nan, math.inf, -math.inf, -math.nan])
 def test_decode_nonfinite_weights_refused(job, bad, data):
     w = job.weights.copy()
     w[data.draw(st.integers(0, w.size - 1))] = bad
-    bad_job = M.Job(job.run_id, job.batch, job.index, job.attempt, job.task_digest, w, job.keep_execution)
-    assert decode_contract(M.encode(bad_job)) is None
+    bad_job = Job(job.run_id, job.batch, job.index, job.attempt, job.task_digest, w, job.keep_execution)
+    assert decode_contract(codec.encode(bad_job)) is None
 
 
 @fuzz(200)
@@ -516,7 +519,7 @@ def test_decode_nonfinite_joint_state_refused(state, bad, where):
         t = bad
     else:
         q[where] = bad
-    assert decode_contract(M.encode(M.JointState(t=t, q=tuple(q)))) is None
+    assert decode_contract(codec.encode(JointState(t=t, q=tuple(q)))) is None
 
 
 @fuzz(200)
@@ -527,7 +530,7 @@ def test_decode_nonfinite_result_numbers_refused(result, bad, data):
     if where == "parts":
         wire["parts"]["x"] = bad
     elif where == "per_step":
-        wire["per_step"] = M.pack_array(np.append(M.unpack_array(wire["per_step"], "p", 1, 10**6), bad))
+        wire["per_step"] = pack_array(np.append(unpack_array(wire["per_step"], "p", 1, 10**6), bad))
     else:
         wire[where] = bad
     assert decode_contract(packb(wire)) is None
@@ -536,9 +539,9 @@ def test_decode_nonfinite_result_numbers_refused(result, bad, data):
 # ---- regressions of decode
 @fuzz(50)
 @example(kind="stream_stop", str_key="", bytes_key=b"")
-@given(kind=st.sampled_from(sorted(M._TYPES)), str_key=st.text(max_size=8), bytes_key=st.binary(max_size=8))
+@given(kind=st.sampled_from(sorted(codec._TYPES)), str_key=st.text(max_size=8), bytes_key=st.binary(max_size=8))
 def test_regression_decode_mixed_str_bytes_unknown_keys(kind, str_key, bytes_key):
-    names = {f.name for f in fields(M._TYPES[kind])} | {"v", "type"}
+    names = {f.name for f in fields(codec._TYPES[kind])} | {"v", "type"}
     assume(str_key not in names)
     # minimal: 84 a1 76 01 a4 74797065 ab 73747265616d5f73746f70 a0 c0 c4 00 c0
     decode_contract(packb({"v": 1, "type": kind, str_key: None, bytes_key: None}))
@@ -549,10 +552,10 @@ def test_regression_decode_mixed_str_bytes_unknown_keys(kind, str_key, bytes_key
 @given(case=st.sampled_from([2, 4, 6]), big=st.integers(2**60, 2**64 - 1), zero_first=st.booleans())
 def test_regression_decode_zero_size_array_with_huge_dimension(case, big, zero_first):
     strategy, path, ndim = _ARRAY_FIELDS[case]
-    msg = {2: M.Result("r", 0, 0, 0, "w", True, execution=None),
-           4: M.Result("r", 0, 0, 0, "w", True,
-                       execution={k: np.zeros((0,) if k == "t" else (0, 6)) for k in M.EXECUTION_FIELDS}),
-           6: M.DemoUpload("s", (M.DemoItem("f", "csv", "rad", np.zeros(0), np.zeros((0, 6))),))}[case]
+    msg = {2: Result("r", 0, 0, 0, "w", True, execution=None),
+           4: Result("r", 0, 0, 0, "w", True,
+                       execution={k: np.zeros((0,) if k == "t" else (0, 6)) for k in EXECUTION_FIELDS}),
+           6: DemoUpload("s", (DemoItem("f", "csv", "rad", np.zeros(0), np.zeros((0, 6))),))}[case]
     wire = wire_of(msg)
     _at_path(wire, path[:-1])[path[-1]] = {"dtype": "<f8", "shape": [0, big] if zero_first else [big, 0], "data": b""}
     decode_contract(packb(wire))

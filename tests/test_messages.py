@@ -14,8 +14,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from skillbus.bus.rollout_messages import STATUS_STATES, Result, Status
 from skillbus.bus.rollout_wire import from_message, to_message
-from skillbus.bus.wire import STATUS_STATES, Result, Status, decode, encode
+from skillbus.bus.wire import decode, encode
 from skillbus.learn.rollout import fingerprint, rollout
 from skillbus.task.spec import load_task
 

@@ -29,8 +29,11 @@ import msgpack
 import numpy as np
 import pytest
 
-from skillbus.bus import wire as messages
-from skillbus.bus.wire import EXECUTION_FIELDS, DemoItem, MessageError, decode, encode
+from skillbus.bus import demo_messages, rollout_messages, schema
+from skillbus.bus.demo_messages import DemoItem
+from skillbus.bus.rollout_messages import EXECUTION_FIELDS
+from skillbus.bus.schema import MessageError
+from skillbus.bus.wire import decode, encode
 from skillbus.robot.profiles import ProtectiveStop
 from skillbus.task.spec import load_task, parse_task
 
@@ -85,10 +88,11 @@ def blocks(*info: str) -> list[Block]:
 def message_classes() -> dict[str, type]:
     """Every message type the library exports, by its wire name."""
     out = {}
-    for name in messages.__all__:
-        cls = getattr(messages, name)
-        if isinstance(cls, type) and isinstance(getattr(cls, "TYPE", None), str):
-            out[cls.TYPE] = cls
+    for module in (rollout_messages, demo_messages):
+        for name in module.__all__:
+            cls = getattr(module, name)
+            if isinstance(cls, type) and isinstance(getattr(cls, "TYPE", None), str):
+                out[cls.TYPE] = cls
     return out
 
 
@@ -254,7 +258,7 @@ def test_msgpack_hex_is_the_credit_example():
 
 
 def test_array_example_of_section_2():
-    a = messages.pack_array(np.array([[1.0, -0.5]]))
+    a = schema.pack_array(np.array([[1.0, -0.5]]))
     text = DOC.read_text()
     shown = re.search(r"<16 bytes ([0-9a-f ]+)>", text).group(1)
     assert a["data"] == bytes.fromhex(shown.replace(" ", ""))
@@ -648,7 +652,7 @@ def results_of(session, run_id: str):
 def test_wrong_shape_ok_result_is_rejected_not_an_error_result(session):
     import time
 
-    from skillbus.bus.wire import Result, Status
+    from skillbus.bus.rollout_messages import Result, Status
     from skillbus_learner.bus import BusConfig, BusEvaluator, _Sample
 
     text = section_text("### What a mismatch does")
@@ -755,7 +759,7 @@ def test_session_settings_are_the_services():
         checked.add(key)
     assert checked == {"mode", "connect/endpoints", "scouting/multicast/enabled", "transport/link/rx/max_message_size"}
     assert json.loads(row(rows, "`transport/link/rx/max_message_size`")[1].strip("`")) == BUS_MAX_MESSAGE_BYTES
-    assert BUS_MAX_MESSAGE_BYTES == 17 * 1024 * 1024 > messages.LIMITS.max_message_bytes == 16 * 1024 * 1024
+    assert BUS_MAX_MESSAGE_BYTES == 17 * 1024 * 1024 > schema.LIMITS.max_message_bytes == 16 * 1024 * 1024
     timed = zenoh_config(TransportConfig(connect_timeout=2.5))
     assert json.loads(timed.get_json("connect/timeout_ms")) == 2500
     assert json.loads(timed.get_json("connect/exit_on_failure")) is True
@@ -855,8 +859,8 @@ def test_promp_basis_is_the_library_basis():
 
 # 6. A job id is never re-used: the worker replays its stored answer whatever the weights.
 def test_a_reused_job_id_replays_the_old_answer(session):
+    from skillbus.bus.rollout_messages import Job, Result, TaskBlob
     from skillbus.bus.transport import keys
-    from skillbus.bus.wire import Job, Result, TaskBlob
     from skillbus_worker.worker import ANSWER_BYTES, ANSWERED_JOBS
 
     text = section_text("### `job` (")
@@ -885,7 +889,7 @@ def test_a_reused_job_id_replays_the_old_answer(session):
 # 9. How many jobs a worker queues: the same in section 8 and in docs/security.md.
 def test_queued_jobs_limit_is_the_workers(session):
     from skillbus.bus.dispatch import DispatchConfig
-    from skillbus.bus.wire import Job, Result
+    from skillbus.bus.rollout_messages import Job, Result
     from skillbus.errors import UsageError
     from skillbus_worker.worker import MAX_BACKLOG, WorkerConfig
 
@@ -975,7 +979,7 @@ def test_run_id_paragraph():
     dt.datetime.strptime(stamp, m.group(1))
     example = re.search(r"e\.g\. `(paper_5_1_bayes-pi2_s0_[0-9-]+)`", text).group(1)
     dt.datetime.strptime(example[len(prefix):], m.group(1))
-    assert re.fullmatch(messages._ID, example)
+    assert re.fullmatch(schema._ID, example)
 
 
 def test_run_ids_follow_the_paragraph_and_never_collide():
@@ -989,4 +993,4 @@ def test_run_ids_follow_the_paragraph_and_never_collide():
     assert run_id_of(a) != run_id_of(b)
     assert run_id_of(a) == "exp-" + hashlib.blake2b(str(a.resolve()).encode(), digest_size=4).hexdigest()
     odd = run_id_of(ROOT / "runs" / ("my run: " + "x" * 200))
-    assert re.fullmatch(messages._ID, odd) and odd.startswith("my-run--xxx") and len(odd) == 100 + 9
+    assert re.fullmatch(schema._ID, odd) and odd.startswith("my-run--xxx") and len(odd) == 100 + 9

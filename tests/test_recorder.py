@@ -14,9 +14,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from skillbus.bus.demo_messages import DemoItem, DemoReply, DemoUpload, JointState, StreamStop
 from skillbus.bus.recorder_client import RecorderClient, RecorderError, fetch_skill_demos
 from skillbus.bus.transport import TransportConfig, keys, open_session, put
-from skillbus.bus.wire import DemoItem, DemoReply, DemoUpload, JointState, StreamStop, decode, encode
+from skillbus.bus.wire import decode, encode
 from skillbus.demos.files import RawDemo, read_demo_file, write_demo_file
 from skillbus.demos.store import DemoStore
 from skillbus.learn.loop import imitate, task_demos

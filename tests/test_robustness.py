@@ -11,8 +11,9 @@ import msgpack
 import numpy as np
 import pytest
 
+from skillbus.bus.rollout_messages import Job, Result, TaskBlob
 from skillbus.bus.transport import TransportConfig, keys, open_session, put, subscribe_to_queue
-from skillbus.bus.wire import Job, Result, TaskBlob, decode, encode
+from skillbus.bus.wire import decode, encode
 from skillbus.learn.loop import learn, task_demos
 from skillbus.runs.folder import read_curve, read_run
 from skillbus.task.spec import load_task

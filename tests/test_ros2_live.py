@@ -29,8 +29,9 @@ import zenoh
 import zenoh.ext as zext
 from rosbags.typesys import Stores, get_typestore
 
+from skillbus.bus.demo_messages import JointState
 from skillbus.bus.transport import TransportConfig, open_session, put
-from skillbus.bus.wire import JointState, encode
+from skillbus.bus.wire import encode
 from skillbus.cli import main as skillbus_main
 from skillbus.demos.files import DemoError, check_demo
 from skillbus.demos.ros2 import (

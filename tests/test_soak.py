@@ -11,8 +11,8 @@ import time
 import numpy as np
 import pytest
 
+from skillbus.bus.rollout_messages import Status
 from skillbus.bus.transport import TransportConfig, open_session
-from skillbus.bus.wire import Status
 from skillbus.learn.rollout import rollout
 from skillbus.task.spec import parse_task
 from skillbus_learner.bus import BusConfig, BusEvaluator
@@ -84,8 +84,8 @@ def test_floods_of_maximal_messages_leave_router_and_worker_memory_flat(services
     one over the bus's limit per round: the router drops the oversized one (its
     transport's max_message_size, set by skillbus.bus.transport), the worker refuses the
     rest, and neither process grows after the first rounds."""
+    from skillbus.bus.schema import LIMITS
     from skillbus.bus.transport import BUS_MAX_MESSAGE_BYTES, keys, put
-    from skillbus.bus.wire import LIMITS
 
     endpoint = services.router()
     router = services.procs[0][0]

@@ -14,8 +14,9 @@ import time
 import numpy as np
 import pytest
 
+from skillbus.bus.rollout_messages import Credit, Job, Result
 from skillbus.bus.transport import TransportConfig, keys, open_session, put, subscribe_to_queue
-from skillbus.bus.wire import Credit, Job, Result, decode, encode
+from skillbus.bus.wire import decode, encode
 from skillbus.fpenv import numeric_class
 from skillbus_learner.run import run_id_of
 

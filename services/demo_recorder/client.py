@@ -45,16 +45,12 @@ from typing import Callable, Iterator
 
 import numpy as np
 
+from skillbus.bus.demo_messages import DemoReply, JointState, StreamStop
 from skillbus.bus.demo_wire import raw_from_demo, raw_from_item
 from skillbus.bus.recorder_client import RecorderClient
+from skillbus.bus.schema import MessageError
 from skillbus.bus.transport import add_transport_args, open_session, subscribe_to_queue, transport_from_args
-from skillbus.bus.wire import (
-    DemoReply,
-    JointState,
-    MessageError,
-    StreamStop,
-    decode,
-)
+from skillbus.bus.wire import decode
 from skillbus.demos.files import (
     FORMATS,
     UNITS,

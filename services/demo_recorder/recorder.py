@@ -19,8 +19,10 @@ import threading
 from dataclasses import dataclass
 from pathlib import Path
 
+from skillbus.bus.demo_messages import DemoQuery, DemoReply, DemoUpload
 from skillbus.bus.demo_wire import demo_from_raw, item_from_stored, raw_from_item
 from skillbus.bus.ready import ReadyFile, add_ready_file_arg
+from skillbus.bus.schema import MessageError
 from skillbus.bus.transport import (
     TransportConfig,
     add_transport_args,
@@ -29,7 +31,7 @@ from skillbus.bus.transport import (
     subscribe_to_queue,
     transport_from_args,
 )
-from skillbus.bus.wire import DemoQuery, DemoReply, DemoUpload, MessageError, decode, encode
+from skillbus.bus.wire import decode, encode
 from skillbus.demos.files import DemoError, check_demo, compare_to_skill
 from skillbus.demos.store import DemoStore, StoreError
 

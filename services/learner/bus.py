@@ -51,9 +51,11 @@ from skillbus.bus.dispatch import (
     WorkerDown,
     WorkerUp,
 )
+from skillbus.bus.rollout_messages import Credit, Job, Result, Status, TaskBlob
 from skillbus.bus.rollout_wire import from_message
+from skillbus.bus.schema import MessageError
 from skillbus.bus.transport import keys, put, serve_queries, subscribe, subscribe_liveliness
-from skillbus.bus.wire import Credit, Job, MessageError, Result, Status, TaskBlob, decode, encode
+from skillbus.bus.wire import decode, encode
 from skillbus.errors import SkillbusError, UsageError
 from skillbus.fpenv import numeric_class as own_numeric_class
 from skillbus.learn.loop import keep_flags

@@ -40,9 +40,11 @@ from multiprocessing.connection import Connection
 from typing import Any, Union
 
 import skillbus  # noqa: F401  (pins the floating point before numpy loads: this is the child's entry too)
+from skillbus.bus.rollout_messages import Credit, Job, Result
 from skillbus.bus.rollout_wire import from_message
+from skillbus.bus.schema import MessageError
 from skillbus.bus.transport import keys, put, subscribe_liveliness_to_queue, subscribe_to_queue
-from skillbus.bus.wire import Credit, Job, MessageError, Result, decode, encode
+from skillbus.bus.wire import decode, encode
 from skillbus.learn.rollout import check_finite, rollout, simulator
 from skillbus.robot.model import N_JOINTS
 from skillbus.task.spec import Task, TaskError, parse_served_task

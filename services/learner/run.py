@@ -22,8 +22,8 @@ from pathlib import Path
 
 import numpy as np
 
+from skillbus.bus.rollout_messages import Status
 from skillbus.bus.transport import TransportConfig, add_transport_args, open_session, transport_from_args
-from skillbus.bus.wire import Status
 from skillbus.errors import UsageError
 from skillbus.learn.algorithms import ALGORITHMS
 from skillbus.learn.loop import InProcessEvaluator, LearnResult, learn

@@ -41,7 +41,9 @@ from typing import Callable
 import msgpack
 
 from skillbus.bus.ready import ReadyFile, add_ready_file_arg
+from skillbus.bus.rollout_messages import Credit, Job, Result, TaskBlob
 from skillbus.bus.rollout_wire import to_message
+from skillbus.bus.schema import LIMITS, MessageError
 from skillbus.bus.transport import (
     LARGE_MESSAGE_BYTES,
     TransportConfig,
@@ -52,7 +54,7 @@ from skillbus.bus.transport import (
     release_memory,
     transport_from_args,
 )
-from skillbus.bus.wire import LIMITS, Credit, Job, MessageError, Result, TaskBlob, decode, encode
+from skillbus.bus.wire import decode, encode
 from skillbus.errors import UsageError
 from skillbus.fpenv import describe as describe_float
 from skillbus.fpenv import numeric_class

@@ -1,7 +1,9 @@
-"""The rollout service's protocol and transport: the wire format, Zenoh sessions and keys, the sans-I/O
-dispatcher, router, status, readiness, and the adapters between roll-outs or demos and their messages.
+"""The rollout service's protocol and transport: the wire format (its schema, the roll-out and the demo
+protocols' messages, their codec), Zenoh sessions and keys, the sans-I/O dispatcher, router, status,
+readiness, and the adapters between roll-outs or demos and their messages.
 
-Modules: ``demo_wire``, ``dispatch``, ``ready``, ``rollout_wire``, ``router``, ``status``, ``transport``, ``wire``. The names below
+Modules: ``demo_messages``, ``demo_wire``, ``dispatch``, ``ready``, ``recorder_client``, ``rollout_messages``,
+``rollout_wire``, ``router``, ``schema``, ``status``, ``transport``, ``wire``. The names below
 are their faces, loaded on first use: importing the package loads none of its modules, so a
 command pays only for what it runs."""
 
@@ -13,28 +15,28 @@ from typing import Any
 #: name -> the module of this package that defines it
 _FACE = {
     "BUS_MAX_MESSAGE_BYTES": "transport",
-    "Credit": "wire",
+    "Credit": "rollout_messages",
     "DEFAULT_ENDPOINT": "transport",
-    "DemoItem": "wire",
-    "DemoQuery": "wire",
-    "DemoReply": "wire",
-    "DemoUpload": "wire",
+    "DemoItem": "demo_messages",
+    "DemoQuery": "demo_messages",
+    "DemoReply": "demo_messages",
+    "DemoUpload": "demo_messages",
     "DispatchConfig": "dispatch",
     "Dispatcher": "dispatch",
     "Fail": "dispatch",
-    "Job": "wire",
-    "JointState": "wire",
+    "Job": "rollout_messages",
+    "JointState": "demo_messages",
     "LEGACY_META_KEYS": "demo_wire",
-    "LIMITS": "wire",
-    "MessageError": "wire",
+    "LIMITS": "schema",
+    "MessageError": "schema",
     "Quarantine": "dispatch",
     "ReadyFile": "ready",
-    "Result": "wire",
-    "SCHEMA_VERSION": "wire",
+    "Result": "rollout_messages",
+    "SCHEMA_VERSION": "schema",
     "Send": "dispatch",
-    "Status": "wire",
-    "StreamStop": "wire",
-    "TaskBlob": "wire",
+    "Status": "rollout_messages",
+    "StreamStop": "demo_messages",
+    "TaskBlob": "rollout_messages",
     "TransportConfig": "transport",
     "Verify": "dispatch",
     "WorkerStats": "dispatch",

@@ -8,7 +8,7 @@ The shapes
 :class:`~skillbus.demos.store.StoredDemo`
     A row of the store: a RawDemo (its ``meta`` as stored, without ``lines``) with
     ``id``, ``skill``, ``created``, ``warnings``, ``n_samples`` and ``duration``.
-:class:`~skillbus.bus.wire.DemoItem`
+:class:`~skillbus.bus.demo_messages.DemoItem`
     The wire form (docs/protocol.md, "Demonstration messages"): the RawDemo's fields,
     ``meta`` as JSON text (``lines`` compacted to ``line_runs``), and the StoredDemo's.
 :class:`~skillbus.demos.formats.Demonstration`
@@ -40,7 +40,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from skillbus.bus.wire import DemoItem
+from skillbus.bus.demo_messages import DemoItem
 from skillbus.demos.files import DemoError, RawDemo, line_runs, lines_from_runs, to_radians
 from skillbus.demos.formats import Demonstration
 

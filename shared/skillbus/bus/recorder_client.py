@@ -6,9 +6,11 @@ from __future__ import annotations
 import builtins
 from typing import Sequence
 
+from skillbus.bus.demo_messages import DemoItem, DemoQuery, DemoReply, DemoUpload
 from skillbus.bus.demo_wire import item_from_raw, raw_from_item
+from skillbus.bus.schema import MessageError
 from skillbus.bus.transport import keys
-from skillbus.bus.wire import DemoItem, DemoQuery, DemoReply, DemoUpload, MessageError, decode, encode
+from skillbus.bus.wire import decode, encode
 from skillbus.demos.files import RawDemo, check_demo
 from skillbus.demos.formats import Demonstration
 from skillbus.errors import SkillbusError

@@ -3,7 +3,7 @@ and back (tests/test_messages.py checks the round trip bit for bit)."""
 
 from __future__ import annotations
 
-from skillbus.bus.wire import Result
+from skillbus.bus.rollout_messages import Result
 from skillbus.learn.rollout import RolloutResult
 from skillbus.robot.sim import Execution
 from skillbus.task.costs import CostResult
@@ -13,7 +13,7 @@ __all__ = ["to_message", "from_message"]
 
 def to_message(r: RolloutResult, run_id: str, batch: int, index: int, attempt: int, worker_id: str,
                rollout_seconds: float = 0.0, held_seconds: float = 0.0) -> Result:
-    """The worker's answer (skillbus.bus.wire.Result, ok) carrying roll-out ``r``.
+    """The worker's answer (skillbus.bus.rollout_messages.Result, ok) carrying roll-out ``r``.
 
     The execution travels only if ``r`` kept it. The one place a RolloutResult becomes a
     message; :func:`from_message` is its inverse (tests/test_messages.py checks the

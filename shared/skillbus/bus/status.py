@@ -7,8 +7,10 @@ from __future__ import annotations
 
 import time
 
+from skillbus.bus.rollout_messages import Status
+from skillbus.bus.schema import MessageError
 from skillbus.bus.transport import TransportConfig, keys, open_session
-from skillbus.bus.wire import MessageError, Status, decode
+from skillbus.bus.wire import decode
 
 __all__ = ["collect_status", "format_status"]
 

@@ -2,7 +2,7 @@
 seeded generator of kinesthetic-like demos.
 
 :data:`UNITS` and :data:`RAW_FORMATS` are defined here, once, for every module that
-names them (skillbus.demos.files's RawDemo, skillbus.bus.wire' DemoItem, the CLIs): this
+names them (skillbus.demos.files's RawDemo, skillbus.bus.demo_messages' DemoItem, the CLIs): this
 module imports numpy and nothing heavier, so the wire messages can import it.
 
 A person guiding the UR5 by hand from one pose to another produces trajectories with
