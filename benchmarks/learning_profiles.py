@@ -523,12 +523,12 @@ def main(argv: list[str] | None = None) -> int:
     if args.quick:
         args.seeds, args.max_updates, args.timing_reps = 1, 3, 3
 
-    from skillbus.learn.algorithms import ALGORITHMS as KNOWN
+    from skillbus.learn.learner import ALGORITHMS as KNOWN
     from skillbus.task.spec import load_task
 
     missing = sorted({a.removesuffix(PROMP_SUFFIX) for a in args.algorithms} - set(KNOWN))
     if missing:
-        parser.error(f"algorithm(s) {', '.join(missing)} not in skillbus.learn.algorithms.ALGORITHMS ({', '.join(KNOWN)})")
+        parser.error(f"algorithm(s) {', '.join(missing)} not in skillbus.learn.learner.ALGORITHMS ({', '.join(KNOWN)})")
 
     started = time.perf_counter()
     date = _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")

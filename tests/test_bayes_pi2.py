@@ -1,20 +1,14 @@
-"""Unit tests of skillbus.learn.algorithms: heuristic window, Bayesian-PI2, PI2 ask/tell, conditioning."""
+"""Unit tests of the learners (skillbus.learn.pi2_learners, conditioning, learner): heuristic window,
+Bayesian-PI2, PI2 ask/tell, conditioning."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from skillbus.learn.algorithms import (
-    ALGORITHMS,
-    PI2,
-    BayesPI2,
-    Conditioning,
-    LearnerParams,
-    heuristic_window,
-    make_learner,
-    relative_change,
-)
+from skillbus.learn.conditioning import Conditioning
+from skillbus.learn.learner import ALGORITHMS, LearnerParams, make_learner, relative_change
+from skillbus.learn.pi2_learners import PI2, BayesPI2, heuristic_window
 from skillbus.primitives.promp import ProMP, ViaPoint
 
 DURATION = 3.0
@@ -258,8 +252,8 @@ def test_learners_do_not_modify_the_promp(promp):
 
 # ------------------------------------------------------------------- make_learner
 def test_make_learner_builds_each_algorithm(promp):
-    from skillbus.learn.algorithms import ILC
     from skillbus.learn.bbo import CMAES, PIBB
+    from skillbus.learn.ilc import ILC
 
     expected = {"pi2": PI2, "bayes-pi2": BayesPI2, "conditioning": Conditioning, "ilc": ILC,
                 "cma-es": CMAES, "pibb": PIBB}

@@ -14,16 +14,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from skillbus.learn.algorithms import (
-    ALGORITHMS,
-    ILC,
-    PI2,
-    BayesPI2,
-    Learner,
-    LearnerParams,
-    exploration_factor,
-    make_learner,
-)
+from skillbus.learn.exploration import exploration_factor
+from skillbus.learn.ilc import ILC
+from skillbus.learn.learner import ALGORITHMS, Learner, LearnerParams, make_learner
+from skillbus.learn.pi2_learners import PI2, BayesPI2
 from skillbus.primitives.promp import BasisFunctions, ProMP, ViaPoint
 
 NEW = ("ilc", "cma-es", "pibb")

@@ -12,9 +12,11 @@ import numpy as np
 import pytest
 
 import skillbus.learn.loop as loop
-from skillbus.learn.algorithms import ILC, PI2, BayesPI2, Conditioning
 from skillbus.learn.bbo import CMAES, PIBB
+from skillbus.learn.conditioning import Conditioning
+from skillbus.learn.ilc import ILC
 from skillbus.learn.loop import InProcessEvaluator, keep_flags, learn
+from skillbus.learn.pi2_learners import PI2, BayesPI2
 from skillbus.task.spec import load_task
 
 from .conftest import ROOT

@@ -25,7 +25,7 @@ import numpy as np
 from skillbus.bus.rollout_messages import Status
 from skillbus.bus.transport import TransportConfig, add_transport_args, open_session, transport_from_args
 from skillbus.errors import UsageError
-from skillbus.learn.algorithms import ALGORITHMS
+from skillbus.learn.learner import ALGORITHMS
 from skillbus.learn.loop import InProcessEvaluator, LearnResult, learn
 from skillbus.robot.profiles import PROFILES
 from skillbus.runs.folder import RunFolder, default_run_dir

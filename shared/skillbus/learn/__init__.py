@@ -1,7 +1,8 @@
 """Learning: PI2, Bayesian-PI2, ILC, conditioning, CMA-ES and PI^BB, one roll-out (the Solver a worker runs), the
 learning loop, the task check.
 
-Modules: ``algorithms``, ``bbo``, ``check``, ``exploration``, ``loop``, ``pi2``, ``rollout``. The names below
+Modules: ``bbo``, ``check``, ``conditioning``, ``exploration``, ``ilc``, ``learner``, ``loop``, ``pi2``,
+``pi2_learners``, ``rollout``. The names below
 are their faces, loaded on first use: importing the package loads none of its modules, so a
 command pays only for what it runs."""
 
@@ -12,19 +13,19 @@ from typing import Any
 
 #: name -> the module of this package that defines it
 _FACE = {
-    "ALGORITHMS": "algorithms",
-    "BayesPI2": "algorithms",
+    "ALGORITHMS": "learner",
+    "BayesPI2": "pi2_learners",
     "CMAES": "bbo",
-    "Conditioning": "algorithms",
-    "EXPLORATIONS": "algorithms",
+    "Conditioning": "conditioning",
+    "EXPLORATIONS": "learner",
     "Evaluator": "loop",
-    "ILC": "algorithms",
+    "ILC": "ilc",
     "InProcessEvaluator": "loop",
     "LearnResult": "loop",
-    "Learner": "algorithms",
-    "LearnerParams": "algorithms",
+    "Learner": "learner",
+    "LearnerParams": "learner",
     "LegCheck": "check",
-    "PI2": "algorithms",
+    "PI2": "pi2_learners",
     "PIBB": "bbo",
     "PoseCheck": "check",
     "RolloutResult": "rollout",
@@ -34,16 +35,16 @@ _FACE = {
     "commanded_trajectory": "rollout",
     "control_costs": "pi2",
     "cost_to_go": "pi2",
-    "exploration_factor": "algorithms",
+    "exploration_factor": "exploration",
     "fingerprint": "rollout",
-    "heuristic_window": "algorithms",
+    "heuristic_window": "pi2_learners",
     "imitate": "loop",
     "keep_flags": "loop",
     "learn": "loop",
-    "make_learner": "algorithms",
+    "make_learner": "learner",
     "pi2_update": "pi2",
     "projected_updates": "pi2",
-    "relative_change": "algorithms",
+    "relative_change": "learner",
     "rollout": "rollout",
     "rollout_probabilities": "pi2",
     "simulator": "rollout",

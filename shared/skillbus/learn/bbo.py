@@ -3,7 +3,7 @@
 Both see a roll-out only through its total cost J_k = sum of its per-step costs (the
 same total as the curve's ``cost``): a whole weight vector is sampled per roll-out and
 no time structure is used, unlike PI2's per-step cost-to-go (Eqs. 8, 12, 13). They
-keep the learners' contract (:class:`skillbus.learn.algorithms.Learner`): ``ask()`` returns K
+keep the learners' contract (:class:`skillbus.learn.learner.Learner`): ``ask()`` returns K
 weight vectors, ``tell()`` takes their per-step costs (via-point errors are unused).
 
 Checkpoints hold no pickled object: a learner's state is the JSON list of every total

@@ -18,7 +18,7 @@ from typing import Any, Callable, Protocol, Sequence
 import numpy as np
 
 from skillbus.demos.formats import Demonstration, simulate_demos
-from skillbus.learn.algorithms import LearnerParams, make_learner, relative_change
+from skillbus.learn.learner import LearnerParams, make_learner, relative_change
 from skillbus.learn.rollout import RolloutResult, rollout
 from skillbus.primitives.promp import ProMP
 from skillbus.task.costs import PART_NAMES
@@ -243,7 +243,7 @@ def learn(
     ----------
     task : Task
     algorithm : str
-        One of skillbus.learn.algorithms.ALGORITHMS.
+        One of skillbus.learn.learner.ALGORITHMS.
     seed : int
         Seeds the learner's exploration noise.
     evaluator : Evaluator, optional

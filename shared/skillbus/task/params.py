@@ -1,5 +1,5 @@
 """The learners' parameters, as a task file's [learner] table gives them (config apart
-from the algorithms that read it: skillbus.learn.algorithms)."""
+from the algorithms that read it: skillbus.learn.learner and its learners)."""
 
 from __future__ import annotations
 
