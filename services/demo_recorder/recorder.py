@@ -23,8 +23,10 @@ from pathlib import Path
 
 import zenoh
 
+from skillbus.bus.demo_messages import DemoQuery, DemoReply, DemoUpload
 from skillbus.bus.demo_wire import demo_from_raw, item_from_stored, raw_from_item
 from skillbus.bus.ready import ReadyFile, add_ready_file_arg
+from skillbus.bus.schema import MessageError
 from skillbus.bus.transport import (
     TransportConfig,
     add_transport_args,
@@ -32,7 +34,7 @@ from skillbus.bus.transport import (
     open_session,
     transport_from_args,
 )
-from skillbus.bus.wire import DemoQuery, DemoReply, DemoUpload, MessageError, decode, encode
+from skillbus.bus.wire import decode, encode
 from skillbus.demos.check import check_demo
 from skillbus.demos.compare import compare_to_skill
 from skillbus.demos.raw import DemoError

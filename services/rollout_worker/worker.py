@@ -40,7 +40,9 @@ from pathlib import Path
 from typing import assert_never
 
 from skillbus.bus.ready import ReadyFile, add_ready_file_arg
+from skillbus.bus.rollout_messages import Credit, Job, TaskBlob
 from skillbus.bus.rollout_wire import to_message
+from skillbus.bus.schema import LIMITS, MessageError
 from skillbus.bus.transport import (
     LARGE_MESSAGE_BYTES,
     TransportConfig,
@@ -51,7 +53,7 @@ from skillbus.bus.transport import (
     release_memory,
     transport_from_args,
 )
-from skillbus.bus.wire import LIMITS, Credit, Job, MessageError, TaskBlob, decode, encode
+from skillbus.bus.wire import decode, encode
 from skillbus.errors import UsageError
 from skillbus.fpenv import describe as describe_float
 from skillbus.fpenv import numeric_class
