@@ -17,7 +17,7 @@ that uses them (spawned processes or separate commands).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -265,18 +265,106 @@ class UR5Sim:
         After a stop the arm stands still where it stopped.
         """
         cfg = self.config
-        model = self._model
-        assert model is not None
         n_steps = q_cmd.shape[0]
         dt = cfg.control_dt
         q_t = servo_target(q_cmd, start, cfg)
-        qd_t = np.zeros_like(q_t)
-        qd_t[1:] = np.diff(q_t, axis=0) / dt
-        qdd_t = np.zeros_like(q_t)
-        qdd_t[1:] = np.diff(qd_t, axis=0) / dt
+        qd_t, qdd_t = _target_derivatives(q_t, dt)
         stop = _limit_stop(qd_t, qdd_t, cfg)
         last = n_steps - 1 if stop is None else stop.step
+        ex_q, ex_qd, torque = self._joint_loop(q_t, qd_t, qdd_t, last, start)
+        model = self._model
+        assert model is not None
+        collision = model.first_collision(ex_q[: last + 1], cfg)
+        if collision is not None:
+            stop = collision
+            last = stop.step
+        if last < n_steps - 1:  # protective stop: the arm stands still from there on
+            ex_q[last + 1 :] = ex_q[last]
+            ex_qd[last:] = 0.0
+            torque[last + 1 :] = 0.0
+        qdd = _time_derivative(ex_qd, dt)
+        t = np.arange(n_steps) * dt
+        return Execution(t=t, q=ex_q, qd=ex_qd, qdd=qdd, torque=torque, q_target=q_t, stop=stop)
 
+    def track_target(self, q_target: np.ndarray) -> Execution:
+        """A UR profile's joint loop fed with a given controller target (step 3 of ``execute``).
+
+        What a real arm's RTDE log shows as ``target_q`` replayed through the profile's
+        joint loop, to compare the executed motion with the log's ``actual_q``
+        (skillbus.calib). servoj's model is skipped (the target is given), and so are
+        the protective stops: the speed and acceleration limits and the geometric
+        checks. The arm starts at rest at ``q_target[0]``. On a target that
+        :func:`servo_target` made and that stops nowhere, the executed motion is that of
+        :meth:`execute`, bit for bit.
+
+        Parameters
+        ----------
+        q_target : array, shape (n_steps, 6)
+            The controller's target at the control rate (rad); row 0 is the start.
+
+        Returns
+        -------
+        Execution
+            ``q_target`` as given, ``stop`` None.
+        """
+        cfg = self.config
+        if not cfg.is_ur:
+            raise ValueError(f"track_target needs a UR profile (ur5-cb3, ur5e), not {cfg.profile!r}")
+        q_t = np.array(q_target, dtype=float)
+        n_steps = q_t.shape[0]
+        if q_t.ndim != 2 or q_t.shape[1] != N_JOINTS or n_steps < 2:
+            raise ValueError(f"target has shape {q_t.shape}, expected (n >= 2, {N_JOINTS})")
+        dt = cfg.control_dt
+        qd_t, qdd_t = _target_derivatives(q_t, dt)
+        ex_q, ex_qd, torque = self._joint_loop(q_t, qd_t, qdd_t, n_steps - 1, q_t[0].copy())
+        qdd = _time_derivative(ex_qd, dt)
+        t = np.arange(n_steps) * dt
+        return Execution(t=t, q=ex_q, qd=ex_qd, qdd=qdd, torque=torque, q_target=q_t, stop=None)
+
+    #: The fields of the config :meth:`adjust` changes in place.
+    ADJUSTABLE = ("payload_mass", "viscous_friction", "coulomb_friction", "friction_compensation")
+
+    def adjust(self, **changes) -> None:
+        """Change the arm's payload mass, joint friction or friction compensation in place.
+
+        For fits that execute many variants of one arm (skillbus.calib): cheaper than
+        loading a new simulator, with the same results bit for bit. The payload's mass
+        (and the inertia of its 5 cm sphere) is changed on the loaded link, so the
+        simulator must have been created with a payload (``payload_mass > 0``), and the
+        mass stays > 0 (PyBullet takes a link of mass 0 for a fixed one).
+
+        Parameters
+        ----------
+        **changes
+            Values of :data:`ADJUSTABLE` fields of the config, validated as in SimConfig.
+        """
+        unknown = sorted(set(changes) - set(self.ADJUSTABLE))
+        if unknown:
+            raise ValueError(f"cannot adjust {', '.join(unknown)}; expected some of {', '.join(self.ADJUSTABLE)}")
+        if not self.config.is_ur:
+            raise ValueError(f"adjust needs a UR profile (ur5-cb3, ur5e), not {self.config.profile!r}")
+        config = replace(self.config, **changes)
+        if "payload_mass" in changes:
+            link = self.link_indices.get("payload")
+            if link is None or not config.payload_mass > 0:
+                raise ValueError(f"payload_mass {config.payload_mass!r}: adjust changes the mass of a loaded payload, "
+                                 "expected a simulator created with a payload and a mass > 0")
+            inertia = 0.4 * config.payload_mass * 0.05**2  # payload_urdf's solid sphere
+            pybullet.changeDynamics(self.robot, link, mass=config.payload_mass,
+                                    localInertiaDiagonal=[inertia] * 3, physicsClientId=self._client)
+        self.config = config
+
+    def _joint_loop(self, q_t: np.ndarray, qd_t: np.ndarray, qdd_t: np.ndarray, last: int,
+                    start: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The controller's joint loop along the target up to step ``last``, from rest at ``start``.
+
+        Returns the executed positions, velocities and torques, shape (n_steps, 6) each,
+        filled up to row ``last`` (the rows after it are zero).
+        """
+        cfg = self.config
+        model = self._model
+        assert model is not None
+        n_steps = q_t.shape[0]
         c = self._client
         robot, joints = self.robot, self.joint_indices
         control, step, states = pybullet.setJointMotorControlArray, pybullet.stepSimulation, pybullet.getJointStates
@@ -321,17 +409,7 @@ class UR5Sim:
             ex_q[1 : last + 1] = [[s[0] for s in r] for r, _ in rows]
             ex_qd[1 : last + 1] = [[s[1] for s in r] for r, _ in rows]
             torque[1 : last + 1] = [tau for _, tau in rows]
-        collision = model.first_collision(ex_q[: last + 1], cfg)
-        if collision is not None:
-            stop = collision
-            last = stop.step
-        if last < n_steps - 1:  # protective stop: the arm stands still from there on
-            ex_q[last + 1 :] = ex_q[last]
-            ex_qd[last:] = 0.0
-            torque[last + 1 :] = 0.0
-        qdd = _time_derivative(ex_qd, dt)
-        t = np.arange(n_steps) * dt
-        return Execution(t=t, q=ex_q, qd=ex_qd, qdd=qdd, torque=torque, q_target=q_t, stop=stop)
+        return ex_q, ex_qd, torque
 
     # --------------------------------------------------------------- kinematics
     def flange_pose(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -452,6 +530,15 @@ def servo_target(q_cmd: np.ndarray, start: np.ndarray, config: SimConfig) -> np.
         x, _ = lfilter([1.0 - alpha], [1.0, -alpha], x, axis=0, zi=(alpha * start)[None, :])
     out[1:] = x
     return out
+
+
+def _target_derivatives(q_t: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """Backward differences of the controller's target: velocity and acceleration, row 0 zero."""
+    qd_t = np.zeros_like(q_t)
+    qd_t[1:] = np.diff(q_t, axis=0) / dt
+    qdd_t = np.zeros_like(q_t)
+    qdd_t[1:] = np.diff(qd_t, axis=0) / dt
+    return qd_t, qdd_t
 
 
 def _limit_stop(qd_t: np.ndarray, qdd_t: np.ndarray, config: SimConfig) -> ProtectiveStop | None:
