@@ -37,7 +37,7 @@ def test_the_full_parser_knows_every_command_and_its_options():
     for name in commands():
         args = {"learn": ["learn", "t.toml"], "check": ["check", "t.toml"], "view": ["view", "r"],
                 "summary": ["summary", "r"], "export": ["export", "r", "--format", "csv", "--out", "o"],
-                "demos": ["demos", "list"]}.get(name, [name])
+                "demos": ["demos", "list"], "calibrate": ["calibrate", "arm.csv"]}.get(name, [name])
         ns = parser.parse_args(args)
         assert ns.command == name and callable(ns.func)
     assert parser.parse_args(["learner", "t.toml"]).distributed is True

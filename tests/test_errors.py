@@ -35,6 +35,7 @@ ERRORS = [
     ("skillbus.runs.export", "ExportError", ValueError),
     ("skillbus.runs.folder", "RunFolderError", ValueError),
     ("skillbus.demos.files", "DemoError", ValueError),
+    ("skillbus.calib.recording", "CalibrationError", ValueError),
     ("skillbus.demos.fit", "DemoFitError", ValueError),
     ("skillbus.demos.rosbag", "JointNamesError", ValueError),
     ("skillbus.demos.store", "StoreError", RuntimeError),

@@ -4,6 +4,7 @@
     skillbus check tasks/paper_5_2.toml
     skillbus router & skillbus worker & skillbus learn tasks/paper_5_1.toml --distributed
     skillbus status
+    skillbus calibrate arm.csv --profile ur5-cb3 --out calibrated.toml
 """
 
 from __future__ import annotations
@@ -86,6 +87,57 @@ def _cmd_status(args: argparse.Namespace) -> int:
     return 1 if any(p.startswith("no answer") for p in problems) else 0
 
 
+def _cmd_calibrate(args: argparse.Namespace) -> int:
+    """Estimate a UR profile's parameters from recordings of the real arm (skillbus.calib)."""
+    import json
+    from pathlib import Path
+
+    from skillbus.calib import CalibrationError, calibrate, read_recording
+
+    fit = [] if args.fit.strip().lower() == "none" else [n.strip() for n in args.fit.split(",") if n.strip()]
+    if args.delay_cycles is not None and args.delay_cycles < 0:
+        raise CalibrationError(f"--delay-cycles {args.delay_cycles}, expected an integer >= 0")
+    recordings = [read_recording(r, args.format, joint_topic=args.joint_topic, command_topic=args.command_topic,
+                                 stamps=args.stamps) for r in args.recordings]
+    result = calibrate(recordings, args.profile, lookahead=args.lookahead, gain=args.gain,
+                       delay_cycles=args.delay_cycles, fit=fit)
+    snippet = result.toml()
+    if args.report:
+        Path(args.report).write_text(json.dumps(result.report(), indent=1) + "\n")
+    if args.out:
+        Path(args.out).write_text(snippet)
+        found = ", ".join(f"{k} {e.value:.4g} +- {e.se:.2g}" for k, e in result.estimates.items())
+        print(f"wrote {args.out}: {found or 'nothing estimated'}" + (f"; report {args.report}" if args.report else ""))
+    else:
+        print(snippet, end="")
+    return 0
+
+
+def _calibrate_args(p: argparse.ArgumentParser) -> None:
+    # Defaults and validation live in skillbus.calib, imported only when this runs.
+    p.add_argument("recordings", nargs="+", metavar="REC",
+                   help="a ur_rtde / RTDE CSV (timestamp, target_q_0..5, actual_q_0..5, and for the servo lag "
+                        "q_cmd_0..5 or servoj_q_0..5) or a ROS bag (joint states and commands)")
+    p.add_argument("--profile", choices=("ur5-cb3", "ur5e"), default="ur5-cb3", help="the profile to calibrate")
+    p.add_argument("--format", choices=("auto", "ur-rtde", "rtde", "ros2"), default="auto",
+                   help="auto: a bag is ros2, a CSV with command columns ur-rtde, else rtde")
+    p.add_argument("--out", default=None, help="write the [sim] and [uncertainty] tables here (default: print them)")
+    p.add_argument("--report", default=None, help="write the whole result, residuals included, as JSON here")
+    p.add_argument("--lookahead", type=float, default=None,
+                   help="servoj lookahead_time the arm was streamed with, s (default: the profile's)")
+    p.add_argument("--gain", type=float, default=None, help="servoj gain it was streamed with (default: the profile's)")
+    p.add_argument("--delay-cycles", type=int, default=None,
+                   help="control cycles from sending a command to the controller using it (default: the profile's)")
+    p.add_argument("--fit", default="payload_mass,friction_compensation",
+                   help="the arm's parameters fitted to the tracking, comma-separated among payload_mass, "
+                        "friction_scale, friction_compensation; none: the servo lag only")
+    p.add_argument("--joint-topic", default="/joint_states", help="ros2: the sensor_msgs/JointState topic")
+    p.add_argument("--command-topic", default=None,
+                   help="ros2: the JointTrajectory or Float64MultiArray command topic (default: the bag's only one)")
+    p.add_argument("--stamps", choices=("bag", "header"), default="bag",
+                   help="ros2: time from the bag's receive times (default) or the messages' header stamps")
+
+
 def _check_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("task")
     p.add_argument("--strict", action="store_true", help="exit 1 when a problem is found")
@@ -151,6 +203,8 @@ _TOOLS: dict[str, Command] = {
     "export": Command("write a finished run's learned skill for a real UR (URScript, ur_rtde, CSV, ROS 2), checked "
                       "against the joint limits", _export_args, _cmd_export, order=100),
     "status": Command("print the live runs and workers on the bus", _status_args, _cmd_status, order=110),
+    "calibrate": Command("estimate a UR profile's servo lag, payload and friction, with their uncertainty, from "
+                         "recordings of the real arm", _calibrate_args, _cmd_calibrate, order=105),
 }
 
 

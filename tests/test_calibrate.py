@@ -1,0 +1,185 @@
+"""`skillbus calibrate` (skillbus.calib): hidden parameters of a generated arm recovered from its
+recordings in each input format, and recordings it cannot use refused with the reason.
+
+The recordings come from the simulator itself (skillbus.calib.synthetic): 10 s of every
+joint moving on ur5-cb3 with a servo lag 1.2 ms longer than the profile's and a 1.6 kg
+payload, actual_q with 0.1 mrad of encoder noise (seeded). The tolerances are the issue's:
+the lag within 0.5 ms, the payload within 0.3 kg.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import tomllib
+
+import numpy as np
+import pytest
+
+from skillbus.calib import CalibrationError, calibrate, read_recording, simulate_recording, write_csv, write_ros2_bag
+from skillbus.calib.recording import FLOAT64_ARRAY, Recording
+from skillbus.cli import main
+from skillbus.robot.profiles import SimConfig, profile_defaults
+
+PROFILE = SimConfig(**profile_defaults("ur5-cb3"))
+HIDDEN_LAG_SHIFT = 1.2e-3  # s more than the profile's 35.0 ms
+HIDDEN_PAYLOAD = 1.6  # kg (the profile's: 1.0)
+HIDDEN = dataclasses.replace(
+    PROFILE, payload_mass=HIDDEN_PAYLOAD,
+    servo_lag_per_lookahead=PROFILE.servo_lag_per_lookahead + HIDDEN_LAG_SHIFT / PROFILE.servo_lookahead_time)
+LAG_TOL = 0.5e-3
+PAYLOAD_TOL = 0.3
+
+pytestmark = pytest.mark.slow
+
+
+@pytest.fixture(scope="module")
+def recording() -> Recording:
+    return simulate_recording(HIDDEN, duration=10.0, seed=0)
+
+
+@pytest.fixture(scope="module")
+def files(recording, tmp_path_factory):
+    d = tmp_path_factory.mktemp("recordings")
+    paths = {"ur-rtde": d / "arm_servoj.csv", "rtde": d / "arm_rtde.csv", "ros2": d / "arm_bag",
+             "ros2-array": d / "arm_bag_array"}
+    write_csv(recording, paths["ur-rtde"], command_prefix="servoj_q_", t0=51234.25)
+    write_csv(recording, paths["rtde"], command_prefix=None, t0=51234.25)
+    write_ros2_bag(recording, paths["ros2"])
+    write_ros2_bag(recording, paths["ros2-array"], command_type=FLOAT64_ARRAY)
+    return paths
+
+
+def lag_of(config: SimConfig) -> float:
+    return config.servo_lag
+
+
+def test_the_hidden_arm_differs_from_the_profile_by_more_than_the_tolerances():
+    assert abs(HIDDEN.servo_lag - PROFILE.servo_lag) - HIDDEN_LAG_SHIFT == pytest.approx(0, abs=1e-12)
+    assert HIDDEN_LAG_SHIFT > LAG_TOL and abs(HIDDEN_PAYLOAD - PROFILE.payload_mass) > PAYLOAD_TOL
+
+
+def test_track_target_replays_what_execute_did_and_adjust_equals_a_new_simulator(recording):
+    from skillbus.robot.sim import UR5Sim, servo_target
+
+    n = 251  # 2 s
+    q_cmd = recording.command[:n]
+    with UR5Sim(PROFILE) as sim:
+        ex = sim.execute(q_cmd, np.zeros_like(q_cmd), q_cmd[0])
+        assert ex.stop is None
+        np.testing.assert_array_equal(sim.track_target(servo_target(q_cmd, q_cmd[0], PROFILE)).q, ex.q)
+        sim.adjust(payload_mass=HIDDEN_PAYLOAD, friction_compensation=0.8)
+        adjusted = sim.track_target(ex.q_target).q
+        with pytest.raises(ValueError, match="cannot adjust servo_gain"):
+            sim.adjust(servo_gain=300.0)
+    with UR5Sim(dataclasses.replace(PROFILE, payload_mass=HIDDEN_PAYLOAD, friction_compensation=0.8)) as fresh:
+        np.testing.assert_array_equal(fresh.track_target(ex.q_target).q, adjusted)
+    assert np.abs(adjusted - ex.q).max() > 1e-5  # the change shows
+
+
+def test_ur_rtde_csv_through_the_command_line(files, tmp_path, capsys):
+    out, report = tmp_path / "calibrated.toml", tmp_path / "calibrated.json"
+    assert main(["calibrate", str(files["ur-rtde"]), "--profile", "ur5-cb3", "--out", str(out),
+                 "--report", str(report)]) == 0
+    assert "wrote" in capsys.readouterr().out
+    snippet = tomllib.loads(out.read_text())
+    sim, unc = snippet["sim"], snippet["uncertainty"]
+    assert sim["profile"] == "ur5-cb3"
+    assert set(sim) == {"profile", "servo_lag_per_lookahead", "payload_mass", "friction_compensation"}
+    found = dataclasses.replace(PROFILE, servo_lag_per_lookahead=sim["servo_lag_per_lookahead"])
+    assert abs(lag_of(found) - HIDDEN.servo_lag) < LAG_TOL
+    assert abs(sim["payload_mass"] - HIDDEN_PAYLOAD) < PAYLOAD_TOL
+    assert abs(sim["friction_compensation"] - HIDDEN.friction_compensation) < 0.05
+    assert {"arms": 8, "seed": 0, "objective": "cvar", "alpha": 0.25}.items() <= unc.items()
+    for key in ("servo_lag", "payload_mass", "friction_compensation"):
+        lo, hi = unc[key]
+        assert lo < hi, key
+    lo, hi = unc["servo_lag"]
+    assert lo < 0 < hi  # ms around the [sim] lag
+    assert 0 <= unc["payload_mass"][0] < sim["payload_mass"] < unc["payload_mass"][1]
+    assert 0 <= unc["friction_compensation"][0] and unc["friction_compensation"][1] <= 1
+    data = json.loads(report.read_text())
+    after = data["tracking"]["after"]
+    # The fitted joint loop leaves the encoder's noise (0.1 mrad RMS), per joint too.
+    assert after["rms_mrad"] == pytest.approx(0.1, rel=0.15)
+    assert len(after["rms_per_joint_mrad"]) == 6 and after["p95_mrad"] > after["rms_mrad"]
+    assert data["tracking"]["before"]["rms_mrad"] > after["rms_mrad"]
+    rec = data["recordings"][0]
+    assert rec["format"] == "ur-rtde" and rec["rate_hz"] == pytest.approx(125.0)
+    assert 0 < rec["target_to_actual"]["lag_ms"] < 2.0  # the joint loop's own, ~1 ms as real arms show
+
+
+def test_rtde_log_without_commands_gives_the_tracking_but_not_the_servo_lag(files):
+    rec = read_recording(files["rtde"])
+    assert rec.format == "rtde" and rec.command is None
+    result = calibrate([rec], "ur5-cb3")
+    assert "servo_lag_per_lookahead" not in result.estimates
+    assert abs(result.estimates["payload_mass"].value - HIDDEN_PAYLOAD) < PAYLOAD_TOL
+    snippet = tomllib.loads(result.toml())
+    assert "servo_lag_per_lookahead" not in snippet["sim"] and "servo_lag" not in snippet["uncertainty"]
+    assert any("cannot be estimated" in n for n in result.notes)
+
+
+def test_ros2_bag_with_joint_trajectory_commands(files):
+    rec = read_recording(files["ros2"])
+    assert rec.format == "ros2" and rec.target is None
+    result = calibrate([rec], "ur5-cb3")
+    assert abs(result.config.servo_lag - HIDDEN.servo_lag) < LAG_TOL
+    assert abs(result.estimates["payload_mass"].value - HIDDEN_PAYLOAD) < PAYLOAD_TOL
+    payload = result.estimates["payload_mass"]
+    assert payload.uncertainty[0] < payload.value < payload.uncertainty[1]
+
+
+def test_ros2_bag_with_float64_array_commands_servo_lag_only(files):
+    result = calibrate([read_recording(files["ros2-array"], "ros2")], "ur5-cb3", fit=())
+    assert set(result.estimates) == {"servo_lag_per_lookahead"}
+    assert abs(result.config.servo_lag - HIDDEN.servo_lag) < LAG_TOL
+
+
+# ------------------------------------------------------------------ refused
+def _rewrite(recording: Recording, path, **changes) -> None:
+    write_csv(dataclasses.replace(recording, **changes), path, command_prefix="q_cmd_")
+
+
+def test_a_recording_it_cannot_use_is_refused_with_the_reason(recording, tmp_path):
+    n = recording.t.shape[0]
+    cases = {}
+    short = slice(0, 126)  # 1 s
+    cases["too short: 1 s, expected at least 2 s"] = dict(
+        t=recording.t[short], actual=recording.actual[short], target=recording.target[short],
+        command_t=recording.t[short], command=recording.command[short])
+    still = np.repeat(recording.target[:1], n, axis=0)
+    cases["has no motion"] = dict(actual=still, target=still, command=still)
+    t = recording.t.copy()
+    t[500], t[501] = t[501], t[500]
+    cases["non-monotonic state timestamps: sample 501"] = dict(t=t, command_t=t)
+    # The command 250 ms ahead of the target: beyond the 200 ms searched.
+    ahead = np.stack([np.interp(recording.t + 0.25, recording.t, recording.target[:, j]) for j in range(6)], axis=1)
+    cases[r"command -> target lag is at the edge of the search range \[-10, 200\] ms"] = dict(command=ahead)
+    for k, (reason, changes) in enumerate(cases.items()):
+        path = tmp_path / f"bad_{k}.csv"
+        _rewrite(recording, path, **changes)
+        with pytest.raises(CalibrationError, match=reason):
+            calibrate([read_recording(path)], "ur5-cb3", fit=())
+
+    text = (tmp_path / "bad_0.csv").read_text().splitlines()
+    header = text[0].split(",")
+    keep = [i for i, name in enumerate(header) if name != "actual_q_3"]
+    missing = tmp_path / "missing.csv"
+    missing.write_text("\n".join(",".join(line.split(",")[i] for i in keep) for line in text) + "\n")
+    with pytest.raises(CalibrationError, match="has no column actual_q_3; expected timestamp, target_q_0..5 and "
+                                               "actual_q_0..5"):
+        read_recording(missing)
+    rtde = tmp_path / "rtde.csv"
+    write_csv(recording, rtde, command_prefix=None)
+    with pytest.raises(CalibrationError, match="has no command columns .* for --format ur-rtde"):
+        read_recording(rtde, "ur-rtde")
+
+
+def test_the_command_line_refuses_in_one_line(tmp_path, capsys):
+    bad = tmp_path / "empty.csv"
+    bad.write_text("timestamp,target_q_0\n")
+    assert main(["calibrate", str(bad)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("skillbus calibrate: error: recording") and "has no column" in err
+    assert len(err.strip().splitlines()) == 1
