@@ -43,7 +43,7 @@ FILE_SECONDS = {
     "test_soak.py": 71, "test_roles.py": 66, "test_fuzz.py": 64, "test_wan.py": 59, "test_cartesian.py": 56,
     "test_recorder.py": 54, "test_viz.py": 52, "test_trust.py": 43, "test_learning.py": 40,
     "test_robustness.py": 27, "test_loop_best.py": 24, "test_access.py": 22, "test_ros2_live.py": 17,
-    "test_ready.py": 14, "test_profiles.py": 13, "test_calibrate.py": 28, "test_fpenv.py": 11, "test_export.py": 11,
+    "test_ready.py": 14, "test_profiles.py": 13, "test_calibrate.py": 20, "test_fpenv.py": 11, "test_export.py": 11,
     "test_ideal_reference.py": 9, "test_checker.py": 8, "test_rosbag.py": 9, "test_learners_extra.py": 8, "test_deploy.py": 7,
 }
 

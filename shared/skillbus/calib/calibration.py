@@ -46,6 +46,8 @@ __all__ = ["Estimate", "Calibration", "calibrate", "UNCERTAINTY_DEFAULTS", "RANG
 UNCERTAINTY_DEFAULTS: dict[str, Any] = {"arms": 8, "seed": 0, "objective": "cvar", "alpha": 0.25}
 #: A range is the estimate +- this many standard errors.
 RANGE_SE = 2.0
+#: Rounds of servo ratio and arm fit again, for recordings without target_q.
+MAX_ROUNDS = 2
 
 
 @dataclass(frozen=True)
@@ -244,8 +246,8 @@ def calibrate(recordings: Sequence[Recording], profile: str = "ur5-cb3", lookahe
     ratios: list[tuple[float, float]] = []
     targets: list[np.ndarray] = []
     actuals: list[np.ndarray] = []
-    pending_ros: list[int] = []  # recordings without target_q: their target needs the ratio
-    commands: list[np.ndarray | None] = []
+    # Recordings without target_q (bags): index -> (command, start, (index in ratios, command -> actual lag, its se)).
+    pending: dict[int, tuple[np.ndarray, np.ndarray, tuple[int, float, float]]] = {}
     for rec in recordings:
         info = rec.describe()
         if abs(rec.rate - config.control_rate) > 0.01 * config.control_rate:
@@ -256,7 +258,6 @@ def calibrate(recordings: Sequence[Recording], profile: str = "ur5-cb3", lookahe
         command = None
         if rec.command is not None and rec.command_t is not None:  # held at its ends
             command = np.stack([np.interp(grid, rec.command_t, rec.command[:, j]) for j in range(6)], axis=1)
-        commands.append(command)
         if rec.target is not None:
             _, target = on_grid(rec.t, rec.target, dt)
             ta = _lag("target -> actual", rec, rec.t, rec.target, rec.t, rec.actual, TRACK_SEARCH)
@@ -272,8 +273,6 @@ def calibrate(recordings: Sequence[Recording], profile: str = "ur5-cb3", lookahe
                 info["servo_lag_per_lookahead"] = ratio
         else:
             assert command is not None and rec.command is not None and rec.command_t is not None
-            targets.append(np.empty((0, 6)))
-            pending_ros.append(len(targets) - 1)
             ca = _lag("command -> actual", rec, rec.command_t, rec.command, rec.t, rec.actual, SERVO_SEARCH)
             info["command_to_actual"] = ca.to_dict()
             # The arm lags the target too: take the profile's joint-loop lag off (its own run).
@@ -281,33 +280,56 @@ def calibrate(recordings: Sequence[Recording], profile: str = "ur5-cb3", lookahe
             loop = _joint_loop_lag(config, nominal)
             info["model_target_to_actual_ms"] = 1e3 * loop
             ratio, slope = _ratio(rec, ca.lag - loop, command, start, config)
+            pending[len(targets)] = (command, start, (len(ratios), ca.lag, ca.se))
             ratios.append((ratio, ca.se / slope))
             info["servo_lag_per_lookahead"] = ratio
+            targets.append(nominal)
         actuals.append(actual)
         reports.append(info)
 
     estimates: dict[str, Estimate] = {}
-    if ratios:
-        weights = np.array([1.0 / max(se, 1e-9) ** 2 for _, se in ratios])
-        ratio = float(np.sum(weights * [r for r, _ in ratios]) / weights.sum())
-        se = float(1.0 / math.sqrt(weights.sum()))
-        config = replace(config, servo_lag_per_lookahead=ratio)
-        lag_se_ms = 1e3 * se * config.servo_lookahead_time
-        lower = max(-RANGE_SE * lag_se_ms, -1e3 * ratio * config.servo_lookahead_time)
-        estimates["servo_lag_per_lookahead"] = Estimate("servo_lag_per_lookahead", ratio, se,
-                                                        (lower, RANGE_SE * lag_se_ms), "s per s of look-ahead")
-    else:
+    if not ratios:
         notes.append("no recording holds the streamed command: servoj's lag (command -> target) cannot be estimated "
                      "from target_q and actual_q alone; the profile's servo_lag_per_lookahead stands")
-    for i in pending_ros:
-        rec = recordings[i]
-        cmd = commands[i]
-        assert cmd is not None
-        targets[i] = model_target(cmd, rec.actual[0], config, config.servo_lag_per_lookahead)
+    arm = config  # the profile's arm: the fit's parameters are relative to it
+    result = None
+    evaluations = rounds = 0
+    # A bag's target is the servoj model's (its ratio from the command -> actual lag less
+    # the joint loop's lag): after a fit of the arm, its joint loop's lag is measured again
+    # and the ratio and the fit redone, until the ratio moves by less than a tenth of its error.
+    for _ in range(1 + (MAX_ROUNDS if pending and fit else 0)):
+        if ratios:
+            arm = replace(arm, servo_lag_per_lookahead=_combine(ratios)[0])
+        for i in pending:
+            cmd, start, _ = pending[i]
+            targets[i] = model_target(cmd, start, arm, arm.servo_lag_per_lookahead)
+        if not fit:
+            break
+        result = fit_tracking(targets, actuals, arm, fit, initial=None if result is None else result.values)
+        evaluations += result.evaluations
+        rounds += 1
+        moved = 0.0
+        for i, (cmd, start, (k, lag, lag_se)) in pending.items():
+            t = np.arange(targets[i].shape[0]) * dt
+            loop = signal_lag(t, targets[i], t, result.executed[i], TRACK_SEARCH, "model's target -> actual")
+            new_ratio, slope = _ratio(recordings[i], lag - loop, cmd, start, arm)
+            moved = max(moved, abs(new_ratio - ratios[k][0]) / max(ratios[k][1], 1e-9))
+            ratios[k] = (new_ratio, lag_se / slope)
+            reports[i]["model_target_to_actual_ms"] = 1e3 * loop
+            reports[i]["servo_lag_per_lookahead"] = new_ratio
+        if moved < 0.1:
+            break
+    config = arm
+    if ratios:
+        ratio, ratio_se = _combine(ratios)  # the last round's (within a tenth of an error of the fit's)
+        config = replace(config, servo_lag_per_lookahead=ratio)
+        lag_se_ms = 1e3 * ratio_se * config.servo_lookahead_time
+        lower = max(-RANGE_SE * lag_se_ms, -1e3 * ratio * config.servo_lookahead_time)
+        estimates["servo_lag_per_lookahead"] = Estimate("servo_lag_per_lookahead", ratio, ratio_se,
+                                                        (lower, RANGE_SE * lag_se_ms), "s per s of look-ahead")
 
     tracking: dict = {}
-    if fit:
-        result = fit_tracking(targets, actuals, config, fit)
+    if result is not None:
         changes: dict = {}
         for name, value, se in zip(result.names, result.values, result.se):
             lo_b, hi_b = PARAMETERS[name]
@@ -324,7 +346,7 @@ def calibrate(recordings: Sequence[Recording], profile: str = "ur5-cb3", lookahe
         loop_lags = [signal_lag(np.arange(len(q)) * dt, tgt, np.arange(len(q)) * dt, q, TRACK_SEARCH,
                                 "model's target -> actual") for tgt, q in zip(targets, result.executed)]
         tracking = {"fitted": list(result.names), "before": result.before, "after": result.after,
-                    "evaluations": result.evaluations, "correlation": np.round(result.correlation, 4).tolist(),
+                    "evaluations": evaluations, "rounds": rounds, "correlation": np.round(result.correlation, 4).tolist(),
                     "model_target_to_actual_ms": 1e3 * float(np.mean(loop_lags))}
         strong = [(a, b, result.correlation[i, j]) for i, a in enumerate(result.names)
                   for j, b in enumerate(result.names) if i < j and abs(result.correlation[i, j]) > 0.95]
@@ -339,6 +361,12 @@ def calibrate(recordings: Sequence[Recording], profile: str = "ur5-cb3", lookahe
                              "meaningful there")
     return Calibration(profile=profile, config=config, estimates=estimates, recordings=reports, tracking=tracking,
                        notes=notes)
+
+
+def _combine(ratios: Sequence[tuple[float, float]]) -> tuple[float, float]:
+    """The inverse-variance weighted mean of (ratio, se) pairs, and its standard error."""
+    weights = np.array([1.0 / max(se, 1e-9) ** 2 for _, se in ratios])
+    return float(np.sum(weights * [r for r, _ in ratios]) / weights.sum()), float(1.0 / math.sqrt(weights.sum()))
 
 
 def _ratio(rec: Recording, lag: float, command: np.ndarray, start: np.ndarray,

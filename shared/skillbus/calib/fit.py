@@ -15,7 +15,8 @@ Two fits (docs/calibration.md, "skillbus calibrate"):
    squares (scipy.optimize.least_squares) of the profile's joint loop, fed with the
    recorded controller target (UR5Sim.track_target), against the recorded actual
    positions. Each evaluation is one PyBullet run per recording; the standard errors
-   come from the Jacobian at the solution, s^2 (J^T J)^-1, s^2 the residuals' variance.
+   come from the Jacobian at the solution, s^2 (J^T J)^-1, s^2 the residuals' variance,
+   widened when the residuals are correlated in time (fewer independent samples).
 """
 
 from __future__ import annotations
@@ -182,7 +183,7 @@ def start_value(config: SimConfig, name: str) -> float:
 
 
 def fit_tracking(targets: Sequence[np.ndarray], actuals: Sequence[np.ndarray], config: SimConfig,
-                 names: Sequence[str] = DEFAULT_FIT) -> TrackingFit:
+                 names: Sequence[str] = DEFAULT_FIT, initial: Sequence[float] | None = None) -> TrackingFit:
     """Fit the arm behind the profile's joint loop to recorded motions.
 
     Parameters
@@ -194,6 +195,8 @@ def fit_tracking(targets: Sequence[np.ndarray], actuals: Sequence[np.ndarray], c
         The profile (a UR one) the parameters not fitted keep.
     names : sequence of str
         Keys of PARAMETERS.
+    initial : sequence of float, optional
+        Where the search starts (default: the profile's values, :func:`start_value`).
 
     Raises
     ------
@@ -228,7 +231,8 @@ def fit_tracking(targets: Sequence[np.ndarray], actuals: Sequence[np.ndarray], c
         lower = np.array([PARAMETERS[n][0] for n in names])
         upper = np.array([PARAMETERS[n][1] for n in names])
         try:
-            result = least_squares(residual, np.clip(x0, lower, upper), bounds=(lower, upper), method="trf",
+            first = x0 if initial is None else np.asarray(initial, dtype=float)
+            result = least_squares(residual, np.clip(first, lower, upper), bounds=(lower, upper), method="trf",
                                    diff_step=1e-3, x_scale=np.maximum(np.abs(x0), 0.1), xtol=1e-6, ftol=1e-8,
                                    max_nfev=60)
         except (ValueError, np.linalg.LinAlgError) as exc:
@@ -243,8 +247,24 @@ def fit_tracking(targets: Sequence[np.ndarray], actuals: Sequence[np.ndarray], c
         cov = s2 * np.linalg.inv(jac.T @ jac)
     except np.linalg.LinAlgError:
         cov = np.full((p, p), np.inf)
-    se = np.sqrt(np.clip(np.diag(cov), 0.0, None))
+    # Residuals that are not white (a model error that drifts slowly, not only the
+    # encoder's noise) carry fewer independent samples than they count: the errors grow
+    # by sqrt(n / n_eff), n_eff = n (1 - rho) / (1 + rho) with rho their lag-1 autocorrelation.
+    rho = _lag1_autocorrelation([(q - a)[skip:] for q, a in zip(executed, actuals)])
+    inflation = math.sqrt((1.0 + rho) / (1.0 - rho)) if rho > 0 else 1.0
+    se = np.sqrt(np.clip(np.diag(cov), 0.0, None)) * inflation
     with np.errstate(invalid="ignore", divide="ignore"):
         corr = cov / np.outer(se, se)
+    after["lag1_autocorrelation"] = rho
     return TrackingFit(names=names, values=tuple(float(v) for v in result.x), se=tuple(float(v) for v in se),
                        correlation=corr, before=before, after=after, evaluations=counter[0], executed=executed)
+
+
+def _lag1_autocorrelation(residuals: Sequence[np.ndarray]) -> float:
+    """The lag-1 autocorrelation of residual series (n_i, 6), pooled over recordings and joints, below 0.99."""
+    num = den = 0.0
+    for r in residuals:
+        c = r - r.mean(axis=0)
+        num += float(np.sum(c[1:] * c[:-1]))
+        den += float(np.sum(c * c))
+    return min(0.99, num / den) if den > 0 else 0.0
