@@ -13,7 +13,11 @@ with counts, at most a few lines a kind every ``LOG_EVERY`` s, and blames only t
 message claims, never a worker it cannot know sent it.
 
 The results are put back in index order, so the learner sees exactly what the
-in-process evaluator gives: the same weights, bit for bit, whatever ran where.
+in-process evaluator gives: the same weights, bit for bit, whatever ran where. A task with
+``[uncertainty]`` sends each candidate as jobs of arms (skillbus.bus.dispatch.arm_chunks:
+several per candidate when there are fewer candidates than workers, one otherwise), and
+its per-arm results, put in ``Task.arms`` order, are combined as in process
+(skillbus.learn.ensemble.combine).
 """
 
 from __future__ import annotations
@@ -31,6 +35,7 @@ import numpy as np
 
 from skillbus.bus.dispatch import (
     Action,
+    ArmShape,
     CreditIn,
     DispatchConfig,
     Dispatcher,
@@ -51,16 +56,17 @@ from skillbus.bus.dispatch import (
     Verify,
     WorkerDown,
     WorkerUp,
+    arm_chunks,
 )
 from skillbus.bus.rollout_messages import Credit, Job, Result, Status, TaskBlob
-from skillbus.bus.rollout_wire import from_message
-from skillbus.bus.schema import MessageError
+from skillbus.bus.rollout_wire import arms_from_message, from_message
+from skillbus.bus.schema import LIMITS, MessageError
 from skillbus.bus.transport import keys, put, serve_queries, subscribe, subscribe_liveliness
 from skillbus.bus.wire import decode, encode
 from skillbus.errors import SkillbusError, UsageError
 from skillbus.fpenv import numeric_class as own_numeric_class
 from skillbus.learn.loop import keep_flags
-from skillbus.learn.rollout import RolloutResult, fingerprint
+from skillbus.learn.rollout import RolloutResult, arms_fingerprint, fingerprint
 from skillbus.robot.model import N_JOINTS
 from skillbus.task.spec import Task
 
@@ -241,6 +247,7 @@ class BusEvaluator:
         self._task_blob = encode(TaskBlob(task.digest(), task.source, task.profile_override))
         self._weights = np.zeros((0, 0))
         self._keep: list[bool] = []
+        self._jobs: list[tuple[int, tuple[int, ...]]] = []  # the batch's jobs: (candidate, arms)
         self._tally = _Tally(log)
         self._told: dict[str, str] = {}  # workers of another class, logged once: id -> class
         # The run's reference: its numeric class, its trust checks and the corroboration of
@@ -411,8 +418,11 @@ class BusEvaluator:
         if self.dispatcher.run_class is None:
             self._set_run_class()
         self.batch += 1
-        self._weights, self._keep = weights, keep
-        self._apply(self.dispatcher.start_batch(self.batch, n, time.monotonic(), keep))
+        self._weights = weights
+        self._jobs = self._split(keep)
+        self._keep = [keep[c] for c, _ in self._jobs]
+        self._apply(self.dispatcher.start_batch(self.batch, len(self._jobs), time.monotonic(), self._keep,
+                                                [arms for _, arms in self._jobs]))
         waiting_since: float | None = None
         warned = False
         while not self.dispatcher.done:
@@ -462,20 +472,52 @@ class BusEvaluator:
                 continue
             self._handle(item)
         results = self.dispatcher.results()
-        self.rollouts_done += n
-        return results
+        self.rollouts_done += sum(len(arms) or 1 for _, arms in self._jobs)
+        if self.task.uncertainty is None:
+            return results
+        return self._combine(n, results)
+
+    def _split(self, keep: list[bool]) -> list[tuple[int, tuple[int, ...]]]:
+        """The batch's jobs, (candidate, arms): one per candidate without an ensemble; with
+        one, each candidate's arms in chunks (skillbus.bus.dispatch.arm_chunks) sized by the
+        live workers, so that one candidate keeps them all busy. Only the grouping depends
+        on the workers: the results are combined from the same per-arm roll-outs."""
+        if self.task.uncertainty is None:
+            return [(c, ()) for c in range(len(keep))]
+        n_arms, n_steps = self.task.uncertainty.arms, self.task.n_steps
+        jobs = []
+        for c, k in enumerate(keep):
+            # One arm's share of a result: per_step, via-point errors, and the execution's 31 values a step.
+            arm_bytes = 8 * n_steps * (32 if k else 1) + 8 * N_JOINTS * len(self.task.via_points) + 1024
+            chunks = arm_chunks(n_arms, len(keep), len(self.dispatcher.usable()),
+                                max(1, min(LIMITS.max_arms, LIMITS.max_message_bytes // 2 // arm_bytes)))
+            jobs += [(c, chunk) for chunk in chunks]
+        return jobs
+
+    def _combine(self, n: int, results: list) -> list[RolloutResult]:
+        """The candidates' results from their jobs' per-arm roll-outs, as in process."""
+        from skillbus.learn.ensemble import combine
+
+        assert self.task.uncertainty is not None
+        per_arm: list[list] = [[None] * self.task.uncertainty.arms for _ in range(n)]
+        for (c, arms), rolled in zip(self._jobs, results, strict=True):
+            for i, r in zip(arms, rolled, strict=True):
+                per_arm[c][i] = r
+        return [combine(self.task, arms) for arms in per_arm]
 
     # ------------------------------------------------------------- actions
     def _apply(self, actions: list[Action]) -> None:
         deadline: list[int] = []
         for action in actions:
             if isinstance(action, Send):
+                candidate, arms = self._jobs[action.index]
                 job = Job(self.run_id, self.batch, action.index, action.attempt, self.task.digest(),
-                          self._weights[action.index], self._keep[action.index])
+                          self._weights[candidate], self._keep[action.index], arms)
                 put(self.session, keys.job(action.worker), encode(job))
             elif isinstance(action, Verify):
-                self._checker.check(self.batch, action.index, self._weights[action.index].copy(),
-                                    self._keep[action.index])
+                candidate, arms = self._jobs[action.index]
+                self._checker.check(self.batch, action.index, self._weights[candidate].copy(),
+                                    self._keep[action.index], arms)
             elif isinstance(action, Redispatched):
                 if action.reason == "deadline":
                     deadline.append(action.index)
@@ -540,7 +582,7 @@ class BusEvaluator:
         elif isinstance(item, CheckerHello):  # the class, set before the first batch (_set_run_class)
             return
         elif isinstance(item, CheckerAnswer):
-            event = ReferenceIn(item.batch, item.index, fingerprint(item.result), item.result)
+            event = ReferenceIn(item.batch, item.index, _fingerprint(item.result), item.result)
         elif isinstance(item, CheckerFailure):
             event = ReferenceFailed(item.batch, item.index, item.message)
         else:
@@ -567,8 +609,17 @@ class BusEvaluator:
             result = decode(item.payload, Result)
         except MessageError as exc:
             return Garbage("result", item.key, str(exc))
-        rolled = from_message(result) if result.ok else None
+        rolled: RolloutResult | tuple[RolloutResult, ...] | None = None
+        if result.ok:
+            rolled = arms_from_message(result) if result.arms else from_message(result)
+        arms = tuple(ArmShape(a.arm, tuple(a.per_step.shape), tuple(a.via_point_error.shape),
+                              a.execution is not None) for a in result.arms)
         return ResultIn(result.run_id, result.worker_id, result.batch, result.index, result.attempt, result.ok,
                         result.error, tuple(result.per_step.shape), tuple(result.via_point_error.shape),
-                        result.execution is not None, fingerprint(rolled) if rolled is not None else "", rolled,
-                        result.rollout_seconds, result.held_seconds)
+                        result.execution is not None, _fingerprint(rolled) if rolled is not None else "", rolled,
+                        result.rollout_seconds, result.held_seconds, arms)
+
+
+def _fingerprint(outcome: RolloutResult | tuple[RolloutResult, ...]) -> str:
+    """The fingerprint of a job's outcome: its roll-out's, or that of its arms' roll-outs."""
+    return arms_fingerprint(outcome) if isinstance(outcome, tuple) else fingerprint(outcome)

@@ -42,7 +42,7 @@ from typing import Any
 
 import skillbus  # noqa: F401  (pins the floating point before numpy loads: this is the child's entry too)
 from skillbus.bus.rollout_messages import Credit, Job, Result
-from skillbus.bus.rollout_wire import from_message
+from skillbus.bus.rollout_wire import arms_from_message, from_message
 from skillbus.bus.schema import MessageError
 from skillbus.bus.transport import keys, put, subscribe_liveliness_to_queue, subscribe_to_queue
 from skillbus.bus.wire import decode, encode
@@ -50,7 +50,7 @@ from skillbus.learn.rollout import check_finite, rollout, simulator
 from skillbus.robot.model import N_JOINTS
 from skillbus.task.spec import Task, TaskError, parse_served_task
 
-__all__ = ["CHECKER_NICE", "ReferenceChecker", "RemoteChecker", "CheckerHello", "CheckerAnswer", "CheckerFailure",
+__all__ = ["CHECKER_NICE", "reference_rollout", "ReferenceChecker", "RemoteChecker", "CheckerHello", "CheckerAnswer", "CheckerFailure",
            "CheckerEvent"]
 
 #: How much the checker process yields to workers on the learner's machine (os.nice).
@@ -103,11 +103,12 @@ def _event(message: tuple) -> CheckerEvent:
 def _child_main(argv: list[str] | None = None) -> int:
     """``python -m skillbus_learner.checker --fd N``: the child's loop.
 
-    In: ``(source, profile, digest, warm)`` once, then ``(batch, index, weights, keep)``
-    per check (None: stop). Out: ``("hello", None, describe())`` once the task is
+    In: ``(source, profile, digest, warm)`` once, then ``(batch, index, weights, keep,
+    arms)`` per check (None: stop). Out: ``("hello", None, describe())`` once the task is
     parsed, ``("ready", None, None)`` once the simulator is built (at once unless
     ``warm``), then one ``("reference", (batch, index), result)`` or ``("check_failed",
-    (batch, index), message)`` per check.
+    (batch, index), message)`` per check. With ``arms`` (a job with arms), the result is
+    the tuple of the roll-outs on those arms of the task's ensemble, in their order.
     """
     parser = argparse.ArgumentParser(prog="python -m skillbus_learner.checker")
     parser.add_argument("--fd", type=int, required=True, help="the learner's end of a socket pair")
@@ -139,14 +140,34 @@ def _child_main(argv: list[str] | None = None) -> int:
             return 0
         if item is None:
             return 0
-        batch, index, weights, keep = item
+        batch, index, weights, keep, arms = item
         try:
-            r = rollout(task, weights, keep_execution=keep)
-            check_finite(r)  # the worker's rule for an error result (docs/protocol.md)
+            r = reference_rollout(task, weights, keep, arms)
         except Exception as exc:  # the learner's own roll-out fails: the run fails with it
             conn.send(("check_failed", (batch, index), f"{type(exc).__name__}: {exc}"))
             continue
         conn.send(("reference", (batch, index), r))
+
+
+def reference_rollout(task: Task, weights, keep: bool, arms: tuple[int, ...] = ()):
+    """The roll-out a worker's answer to the job (``weights``, ``keep``, ``arms``) must equal:
+    one RolloutResult, or with ``arms`` the tuple of the roll-outs on those arms of the task's
+    ensemble. Raises as the worker answers with an error (docs/protocol.md): a cost that is
+    not finite, arms the task does not have."""
+    if not arms:
+        r = rollout(task, weights, keep_execution=keep)
+        check_finite(r)  # the worker's rule for an error result (docs/protocol.md)
+        return r
+    ensemble = task.arms
+    if not ensemble or arms[-1] >= len(ensemble):
+        raise ValueError(f"arms {list(arms)[:8]} of task {task.name}, whose ensemble has {len(ensemble)} arms")
+    out = tuple(rollout(task.on_arm(ensemble[i]), weights, keep_execution=keep) for i in arms)
+    for i, r in zip(arms, out, strict=True):
+        try:
+            check_finite(r)
+        except ValueError as exc:
+            raise ValueError(f"arm {i}: {exc}") from None
+    return out
 
 
 class _Checker:
@@ -235,12 +256,13 @@ class ReferenceChecker(_Checker):
     def alive(self) -> bool:
         return self._process is not None and self._process.poll() is None
 
-    def check(self, batch: int, index: int, weights, keep: bool) -> None:
-        """Ask for the reference roll-out of ``weights`` (answered on the inbox)."""
+    def check(self, batch: int, index: int, weights, keep: bool, arms: tuple[int, ...] = ()) -> None:
+        """Ask for the reference roll-out of ``weights`` (on ``arms`` of the task's ensemble,
+        if any; answered on the inbox)."""
         self.start()
         with self._lock:
             if self._dead is None:
-                self._requests.put((batch, index, weights, keep))
+                self._requests.put((batch, index, weights, keep, tuple(arms)))
                 return
         # The child is gone: say so again, never leave a check unanswered.
         self.inbox.put(CheckerFailure(batch, index, self._dead))
@@ -346,7 +368,8 @@ class RemoteChecker(_Checker):
         self.run_id = run_id
         self.check_timeout = check_timeout
         self._events: queue.Queue = queue.Queue()
-        self._pending: dict[tuple[int, int], tuple[int, float, bool]] = {}  # -> (attempt, sent at, keep)
+        self._pending: dict[tuple[int, int], tuple[int, float, bool, tuple[int, ...]]] = {}  # -> (attempt,
+        # sent at, keep, arms)
         self._sequence = 0
         self._subs: list = []
         self._thread: threading.Thread | None = None
@@ -363,13 +386,13 @@ class RemoteChecker(_Checker):
         self._thread = threading.Thread(target=self._serve, name="skillbus-remote-checker", daemon=True)
         self._thread.start()
 
-    def check(self, batch: int, index: int, weights, keep: bool) -> None:
+    def check(self, batch: int, index: int, weights, keep: bool, arms: tuple[int, ...] = ()) -> None:
         self.start()
         with self._lock:
             if self._dead is None:
                 self._sequence += 1
-                self._pending[(batch, index)] = (self._sequence, time.monotonic(), keep)
-                job = Job(self.run_id, batch, index, self._sequence, self.task.digest(), weights, keep)
+                self._pending[(batch, index)] = (self._sequence, time.monotonic(), keep, tuple(arms))
+                job = Job(self.run_id, batch, index, self._sequence, self.task.digest(), weights, keep, tuple(arms))
                 put(self.session, keys.check(self.checker_id), encode(job))
                 return
         self.inbox.put(CheckerFailure(batch, index, self._dead or "the checker is gone"))
@@ -388,7 +411,7 @@ class RemoteChecker(_Checker):
                 tag = ""
             now = time.monotonic()
             with self._lock:
-                late = [k for k, (_, sent, _) in self._pending.items() if now - sent > self.check_timeout]
+                late = [k for k, (_, sent, _, _) in self._pending.items() if now - sent > self.check_timeout]
             if late:
                 self._gone(f"the run's checker {self.checker_id} did not answer a check within "
                            f"{self.check_timeout:g} s")
@@ -422,13 +445,17 @@ class RemoteChecker(_Checker):
         if not result.ok:
             self.inbox.put(CheckerFailure(*key, f"the run's checker {self.checker_id}: {result.error}"))
             return
-        if (result.per_step.shape != (self.task.n_steps,)
-                or result.via_point_error.shape != (len(self.task.via_points), N_JOINTS)
-                or (pending[2] and result.execution is None)):
+        keep, arms = pending[2], pending[3]
+        outcomes = result.arms or (result,)  # each an ArmResult, or the result itself
+        if (tuple(a.arm for a in result.arms) != arms
+                or any(o.per_step.shape != (self.task.n_steps,)
+                       or o.via_point_error.shape != (len(self.task.via_points), N_JOINTS)
+                       or (keep and o.execution is None) for o in outcomes)):
             self.inbox.put(CheckerFailure(*key, f"the run's checker {self.checker_id} answered a malformed "
-                                                f"result (per_step {result.per_step.shape})"))
+                                                f"result (arms {[a.arm for a in result.arms]}, expected "
+                                                f"{list(arms)}; per_step {[o.per_step.shape for o in outcomes]})"))
             return
-        self.inbox.put(CheckerAnswer(*key, from_message(result)))
+        self.inbox.put(CheckerAnswer(*key, arms_from_message(result) if arms else from_message(result)))
 
     def close(self, timeout: float = 5.0) -> None:
         self._stop.set()

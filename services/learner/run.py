@@ -301,14 +301,6 @@ def _resume(cfg: LearnConfig, out: Path) -> tuple[LearnConfig, Task, RunFolder, 
     return cfg, task, folder, checkpoint, demos
 
 
-def _check_evaluator(cfg: LearnConfig, task: Task) -> None:
-    """UsageError for a task the chosen evaluator cannot roll out."""
-    if cfg.distributed and task.uncertainty is not None:
-        raise UsageError(f"task '{task.name}' has an [uncertainty] ensemble of {task.uncertainty.arms} arms, which "
-                         "`skillbus learn` rolls out in this process; the bus's jobs carry one arm (drop "
-                         "--distributed, or the [uncertainty] table)")
-
-
 def run(cfg: LearnConfig) -> Path:
     """Learn ``cfg.task_path`` (or continue ``cfg.resume``) and write its run folder."""
     checkpoint = None
@@ -321,7 +313,6 @@ def run(cfg: LearnConfig) -> Path:
         print(f"resuming {out} after update {int(checkpoint['curve'][-1]['update'])}", file=sys.stderr)
     else:
         task = load_task(cfg.task_path, profile=cfg.profile)
-        _check_evaluator(cfg, task)
         out = cfg.out or default_run_dir(cfg.runs_root, task.name, cfg.algorithm, cfg.seed)
         max_updates = cfg.updates or task.learner.max_updates
         folder = RunFolder(Path(out))

@@ -6,7 +6,7 @@
   replay); send the same answer again, bytes for bytes, without rolling it out;
 - :class:`Refuse`: answer with an error result naming the cause (a job that does not
   decode but names its run and ids, a backlog over ``max_backlog``, weights of the wrong
-  shape for the task);
+  shape for the task, arms its task's ensemble does not have);
 - :class:`Drop`: nothing can be answered (a message that does not even say whose job it
   is); the learner's timeout re-dispatches it;
 - :class:`Roll`: roll it out.
@@ -87,7 +87,8 @@ def _error_target(data: bytes) -> JobId | None:
         obj = msgpack.unpackb(data, raw=False)
         ids = (obj["run_id"], obj["batch"], obj["index"], obj["attempt"])
         # Validated as a job's ids are (types, ranges): a bogus id is not answered.
-        Job.from_wire({**obj, "weights": {"dtype": "<f8", "shape": [0], "data": b""},
+        rest = {k: v for k, v in obj.items() if k != "arms"}  # bad arms are answered too
+        Job.from_wire({**rest, "weights": {"dtype": "<f8", "shape": [0], "data": b""},
                        "task_digest": "0" * 64, "keep_execution": False})
         return ids
     except Exception:
@@ -129,11 +130,18 @@ class JobBook:
         return Roll(job)
 
     @staticmethod
-    def check(job: Job, n_weights: int, task_name: str) -> str | None:
-        """Why ``job``'s weights do not fit its task (``n_weights`` of task ``task_name``), or
-        None; the adapter answers it with :meth:`error`."""
+    def check(job: Job, n_weights: int, task_name: str, n_arms: int = 0) -> str | None:
+        """Why ``job`` does not fit its task (``n_weights`` of task ``task_name``, whose
+        ``[uncertainty]`` ensemble has ``n_arms`` arms, 0 without one), or None; the adapter
+        answers it with :meth:`error`."""
         if job.weights.shape != (n_weights,):
             return f"weights have shape {job.weights.shape}, expected ({n_weights},) for task {task_name}"
+        if job.arms and n_arms == 0:
+            return (f"job names arms {list(job.arms)[:8]} of task {task_name}, which has no [uncertainty] "
+                    "ensemble; expected no arms")
+        if job.arms and job.arms[-1] >= n_arms:
+            return (f"job names arm {job.arms[-1]} of task {task_name}, whose ensemble has {n_arms} arms; "
+                    f"expected indices 0 to {n_arms - 1}")
         return None
 
     def error(self, job: Job, error: str) -> Refuse:

@@ -41,7 +41,7 @@ from typing import assert_never
 
 from skillbus.bus.ready import ReadyFile, add_ready_file_arg
 from skillbus.bus.rollout_messages import Credit, Job, TaskBlob
-from skillbus.bus.rollout_wire import to_message
+from skillbus.bus.rollout_wire import to_arms_message, to_message
 from skillbus.bus.schema import LIMITS, MessageError
 from skillbus.bus.transport import (
     LARGE_MESSAGE_BYTES,
@@ -240,24 +240,36 @@ class _Worker:
     def _roll(self, job: Job, arrived: float | None) -> None:
         try:
             task = self._task(job.task_digest)
-            wrong = self.book.check(job, task.n_weights, task.name)
+            n_arms = 0 if task.uncertainty is None else task.uncertainty.arms
+            wrong = self.book.check(job, task.n_weights, task.name, n_arms)
             if wrong is not None:
                 raise MessageError(wrong)
             log.debug("start %s/%d/%d/%d", job.run_id, job.batch, job.index, job.attempt)
             started = time.perf_counter()
             held = 0.0 if arrived is None else max(0.0, started - arrived)
-            r = self.solver(task, job.weights, keep_execution=job.keep_execution)
+            # A job with arms: the same roll-out on each of those arms of the task's ensemble.
+            ensemble = task.arms if job.arms else ()
+            rolled = [self.solver(task.on_arm(ensemble[i]), job.weights, keep_execution=job.keep_execution)
+                      for i in job.arms] or [self.solver(task, job.weights, keep_execution=job.keep_execution)]
             elapsed = time.perf_counter() - started
-            check_finite(r)
+            for i, r in enumerate(rolled):
+                try:
+                    check_finite(r)
+                except ValueError as exc:
+                    raise ValueError(f"arm {job.arms[i]}: {exc}" if job.arms else str(exc)) from None
         except (MessageError, TaskError, ValueError, RuntimeError) as exc:
             log.error("job %s/%d/%d failed: %s", job.run_id, job.batch, job.index, exc)
             log.debug("traceback of the failed job %s/%d/%d:", job.run_id, job.batch, job.index, exc_info=True)
             put(self.session, self.role.results(job.run_id), self.book.error(job, str(exc)).payload)
             return
-        if job.keep_execution and r.execution is None:  # rollout(keep_execution=True) always returns it
+        if job.keep_execution and any(r.execution is None for r in rolled):  # rollout(keep_execution=True) keeps it
             raise RuntimeError(f"roll-out {job.run_id}/{job.batch}/{job.index} returned no execution")
-        result = to_message(r, job.run_id, job.batch, job.index, job.attempt, self.worker_id,
-                            rollout_seconds=elapsed, held_seconds=held)
+        if job.arms:
+            result = to_arms_message(job.arms, rolled, job.run_id, job.batch, job.index, job.attempt, self.worker_id,
+                                     rollout_seconds=elapsed, held_seconds=held)
+        else:
+            result = to_message(rolled[0], job.run_id, job.batch, job.index, job.attempt, self.worker_id,
+                                rollout_seconds=elapsed, held_seconds=held)
         put(self.session, self.role.results(job.run_id), self.book.answer(result))
         if self.viz is not None:
             self.viz.rollout(job.run_id, job.batch, elapsed)

@@ -31,7 +31,7 @@ import pytest
 
 from skillbus.bus import demo_messages, rollout_messages, schema
 from skillbus.bus.demo_messages import DemoItem
-from skillbus.bus.rollout_messages import EXECUTION_FIELDS
+from skillbus.bus.rollout_messages import EXECUTION_FIELDS, ArmResult
 from skillbus.bus.schema import MessageError
 from skillbus.bus.wire import decode, encode
 from skillbus.robot.profiles import ProtectiveStop
@@ -200,6 +200,8 @@ def test_the_document_has_an_example_of_every_message_type():
     assert any(e["type"] == "task" and "profile" in e for e in examples)
     assert any(e["type"] == "result" and e["ok"] is False for e in examples)
     assert any(e["type"] == "result" and e.get("execution") is not None for e in examples)
+    assert any(e["type"] == "job" and "arms" in e for e in examples)
+    assert any(e["type"] == "result" and "arms" in e for e in examples)
 
 
 @pytest.mark.parametrize("block", MESSAGE_BLOCKS, ids=lambda b: f"{json.loads(b.text)['type']}")
@@ -246,6 +248,7 @@ def test_nested_maps_are_documented():
     result = section_tables(message_heading("result"))
     assert set().union(*result[1]) == set(EXECUTION_FIELDS)
     assert set().union(*result[2]) == wire_fields(ProtectiveStop)
+    assert set().union(*result[3]) == wire_fields(ArmResult)
 
 
 def test_msgpack_hex_is_the_credit_example():
@@ -277,13 +280,28 @@ def test_refused_example_gives_the_documented_error(block: Block):
 def test_examples_fit_the_example_task():
     """The examples are one conversation about the example task of section 4.3."""
     (toml_block,) = blocks("toml", "example-task")
+    (uncertainty_block,) = blocks("toml", "example-uncertainty")
     task = parse_task(toml_block.text)
+    ensemble = parse_task(toml_block.text + "\n" + uncertainty_block.text, profile="ur5-cb3")  # "Jobs with arms"
     examples = [json.loads(b.text) for b in MESSAGE_BLOCKS]
     digests = {None: task.digest(), "ur5-cb3": parse_task(toml_block.text, profile="ur5-cb3").digest()}
     for e in examples:
-        if e["type"] == "job":
+        if e["type"] == "job" and "arms" in e:
+            assert e["task_digest"] == ensemble.digest()
+            assert ensemble.digest() in DOC.read_text()
+            assert all(0 <= i < len(ensemble.arms) for i in e["arms"])
+        elif e["type"] == "job":
             assert e["task_digest"] == task.digest()
+        if e["type"] == "job":
             assert e["weights"]["shape"] == [task.n_weights] == [len(e["weights"]["data"])]
+        if e["type"] == "result" and "arms" in e:
+            assert e["ok"] and e["per_step"]["shape"] == [0] and e["via_point_error"]["shape"] == [0, 6]
+            for entry in e["arms"]:
+                assert 0 <= entry["arm"] < len(ensemble.arms)
+                assert entry["per_step"]["shape"] == [ensemble.n_steps]
+                assert entry["via_point_error"]["shape"] == [len(ensemble.via_points), 6]
+                assert math.isclose(sum(entry["per_step"]["data"]), sum(entry["parts"].values()), rel_tol=1e-6)
+            continue
         if e["type"] == "task":
             assert e["source"] == toml_block.text
             assert e["digest"] == digests[e.get("profile")]
@@ -610,7 +628,8 @@ def row(rows: list[list[str]], first: str) -> list[str]:
 
 (EXAMPLE_TASK_BLOCK,) = blocks("toml", "example-task")
 EXAMPLE_TASK = parse_task(EXAMPLE_TASK_BLOCK.text)
-(EXAMPLE_JOB,) = [json.loads(b.text) for b in MESSAGE_BLOCKS if json.loads(b.text)["type"] == "job"]
+(EXAMPLE_JOB,) = [json.loads(b.text) for b in MESSAGE_BLOCKS
+                  if json.loads(b.text)["type"] == "job" and "arms" not in json.loads(b.text)]
 EXAMPLE_WEIGHTS = np.array(EXAMPLE_JOB["weights"]["data"])
 
 
@@ -667,7 +686,7 @@ def test_wrong_shape_ok_result_is_rejected_not_an_error_result(session):
         now = time.monotonic()
         ev._apply(ev.dispatcher.on_alive("w1", now))
         ev.batch += 1
-        ev._weights, ev._keep = EXAMPLE_WEIGHTS[None, :], [False]
+        ev._weights, ev._keep, ev._jobs = EXAMPLE_WEIGHTS[None, :], [False], [(0, ())]
         ev._apply(ev.dispatcher.start_batch(ev.batch, 1, now))
         wrong = Result(run_id="docwrongshape", batch=ev.batch, index=0, attempt=0, worker_id="w1", ok=True,
                        per_step=np.zeros(task.n_steps + 1), parts={"smoothness": 0.0},

@@ -92,3 +92,32 @@ def test_a_job_missing_an_id_is_dropped(field):
     wire = msgpack.unpackb(encode(job()), raw=False)
     del wire[field]
     assert isinstance(JobBook("w-1").receive(msgpack.packb(wire, use_bin_type=True)), Drop)
+
+
+def test_a_job_naming_arms_its_task_lacks_is_an_error_naming_the_cause():
+    with_arms = Job("run-1", 7, 3, 0, DIGEST, np.zeros(186), False, (0, 2))
+    assert JobBook.check(with_arms, 186, "paper_5_1", n_arms=3) is None
+    assert JobBook.check(with_arms, 186, "paper_5_1", n_arms=2) == (
+        "job names arm 2 of task paper_5_1, whose ensemble has 2 arms; expected indices 0 to 1")
+    assert JobBook.check(with_arms, 186, "paper_5_1") == (
+        "job names arms [0, 2] of task paper_5_1, which has no [uncertainty] ensemble; expected no arms")
+    assert JobBook.check(job(), 186, "paper_5_1", n_arms=3) is None  # no arms: the nominal arm, ensemble or not
+    # The weights are checked first.
+    assert JobBook.check(Job("run-1", 7, 3, 0, DIGEST, np.zeros(6), False, (5,)), 186, "t").startswith(
+        "weights have shape (6,)")
+
+
+@pytest.mark.parametrize("arms, says", [
+    ([3, 1], "field 'arms' is [3, 1], expected distinct indices in ascending order"),
+    ([0, 0], "field 'arms' is [0, 0], expected distinct indices in ascending order"),
+    ([64], "field 'arms' holds 64, expected arm indices, integers in [0, 63]"),
+    ([], "field 'arms' must be a list of 1 to 64 arm indices"),
+])
+def test_a_job_with_bad_arms_is_answered_with_an_error_result(arms, says):
+    book = JobBook("w-1")
+    wire = msgpack.unpackb(encode(job()), raw=False)
+    refused = book.receive(msgpack.packb({**wire, "arms": arms}, use_bin_type=True))
+    assert isinstance(refused, Refuse) and refused.job_id == ("run-1", 7, 3, 0)
+    reply = decode(refused.payload, Result)
+    assert (reply.ok, reply.error) == (False, f"job rejected: {says}")
+    assert isinstance(book.receive(encode(Job("run-1", 7, 4, 0, DIGEST, np.zeros(186), False, (1, 2)))), Roll)

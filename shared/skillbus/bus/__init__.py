@@ -15,6 +15,7 @@ from typing import Any
 #: name -> the module of this package that defines it
 _FACE = {
     "BUS_MAX_MESSAGE_BYTES": "transport",
+    "ArmResult": "rollout_messages",
     "Credit": "rollout_messages",
     "DEFAULT_ENDPOINT": "transport",
     "DemoItem": "demo_messages",
@@ -42,6 +43,7 @@ _FACE = {
     "WorkerStats": "dispatch",
     "add_ready_file_arg": "ready",
     "add_transport_args": "transport",
+    "arms_from_message": "rollout_wire",
     "collect_status": "status",
     "decode": "wire",
     "demo_from_raw": "demo_wire",
@@ -59,6 +61,7 @@ _FACE = {
     "run_router": "router",
     "subscribe_liveliness_to_queue": "transport",
     "subscribe_to_queue": "transport",
+    "to_arms_message": "rollout_wire",
     "to_message": "rollout_wire",
     "transport_from_args": "transport",
 }

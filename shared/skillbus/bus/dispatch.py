@@ -51,8 +51,10 @@ The rules, each tested in tests/bus/test_dispatch.py:
    if it would finish it sooner by at least half a roll-out. Results are deterministic, so the first to arrive
    wins; the others are counted as duplicates and never accepted twice.
 7. **Acceptance.** A result counts only for the current batch, from the worker the
-   (index, attempt) was sent to, not quarantined; anything else is counted (rejected
-   or duplicate) and ignored. An error result (including a non-finite cost, which the
+   (index, attempt) was sent to, not quarantined, of the task's shapes; for a job with
+   ``arms`` (a weight vector on several arms of the task's ensemble) it must report
+   exactly the job's arms, in its order, each of the task's shapes (and each with the
+   execution, if asked for); anything else is counted (rejected or duplicate) and ignored. An error result (including a non-finite cost, which the
    worker reports as an error) is retried, at most ``max_attempts`` times. Anyone who
    may put results can forge one under an honest worker's id, so with
    ``corroborate_errors`` (the learner's setting) an error is believed only when the
@@ -63,7 +65,8 @@ The rules, each tested in tests/bus/test_dispatch.py:
    it is accepted first. Without it, ``max_attempts`` errors of one roll-out fail the run.
 8. **Trust by determinism.** A roll-out is a pure function of (task, weights), so a
    result can be checked by computing it again elsewhere (``Verify`` action: the
-   adapter rolls it out in the learner's checker process and reports its fingerprint). A
+   adapter rolls it out in the learner's checker process, on the job's arms if it has
+   any, and reports its fingerprint, which covers every arm). A
    worker's first ``verify_first`` results are checked before any is used; after that
    a pseudo-random ``verify_rate`` share of them, keyed by ``seed`` (which the adapter
    keeps secret, so that a worker cannot tell which of its answers will be checked). Which ones is known when a
@@ -109,6 +112,7 @@ __all__ = [
     "WorkerDown",
     "CreditIn",
     "ResultIn",
+    "ArmShape",
     "Garbage",
     "ReferenceIn",
     "ReferenceFailed",
@@ -124,6 +128,7 @@ __all__ = [
     "Incompatible",
     "Dispatcher",
     "WorkerStats",
+    "arm_chunks",
 ]
 
 
@@ -191,6 +196,35 @@ class RunShape:
     n_joints: int = 6
 
 
+def arm_chunks(n_arms: int, n_candidates: int, n_workers: int, max_per_job: int = 64) -> list[tuple[int, ...]]:
+    """How one candidate's ``n_arms`` arms are grouped into jobs (a job with arms).
+
+    ceil(n_workers / n_candidates) jobs per candidate, at least 1 and at most
+    ``n_arms``, and at least ceil(n_arms / max_per_job) (the size of a result): a lone
+    candidate (ILC asks for one per update) keeps every worker busy, and a batch of at
+    least as many candidates as workers is one job, one round trip, per candidate. The
+    arms go in contiguous runs of near-equal size, the longer ones first; which worker
+    runs which job, and how the arms are grouped, never changes a result.
+
+    Returns
+    -------
+    list of tuple of int
+        The jobs' arm indices, ascending, covering 0 .. n_arms - 1 once.
+    """
+    if n_arms < 1 or n_candidates < 1 or max_per_job < 1:
+        raise ValueError(f"arm_chunks({n_arms}, {n_candidates}, {n_workers}, {max_per_job}): expected at least one "
+                         "arm, one candidate and one arm per job")
+    jobs = min(n_arms, max(1, -(-max(1, n_workers) // n_candidates)))
+    jobs = max(jobs, -(-n_arms // max_per_job))
+    size, longer = divmod(n_arms, jobs)
+    chunks, start = [], 0
+    for j in range(jobs):
+        end = start + size + (1 if j < longer else 0)
+        chunks.append(tuple(range(start, end)))
+        start = end
+    return chunks
+
+
 # ------------------------------------------------------------------------ events
 @dataclass(frozen=True)
 class WorkerUp:
@@ -218,8 +252,19 @@ class CreditIn:
 
 
 @dataclass(frozen=True)
+class ArmShape:
+    """What one arm's entry of a result of a job with arms claims: its arm and its shapes."""
+
+    arm: int
+    per_step_shape: tuple[int, ...]
+    via_point_error_shape: tuple[int, ...]
+    has_execution: bool = False
+
+
+@dataclass(frozen=True)
 class ResultIn:
-    """A result message, decoded: its ids, what it claims, and its numbers' fingerprint."""
+    """A result message, decoded: its ids, what it claims, and its numbers' fingerprint
+    (``arms``: the entries of the answer to a job with arms, whose own shapes are then empty)."""
 
     run_id: str
     worker: str
@@ -235,6 +280,7 @@ class ResultIn:
     result: Any = None
     rollout_seconds: float = 0.0
     held_seconds: float = 0.0
+    arms: tuple[ArmShape, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -448,6 +494,7 @@ class Dispatcher:
         self._unannounced: dict[str, tuple[int, int, str]] = {}  # id -> its credit, until its token (rule 1)
         self._claims: dict[int, list[dict]] = {}  # index -> error results not corroborated yet (rule 7)
         self._keep: list[bool] = []  # the batch's roll-outs whose execution was asked for
+        self._arms: list[tuple[int, ...]] = []  # each job's arms of the task's ensemble (() : none)
         self._requeued: list[Redispatched] = []  # made by _again, handed out by handle()
         self._told_incompatible: set[str] = set()
         self.batch: int | None = None
@@ -528,13 +575,21 @@ class Dispatcher:
             return ""
         if r.run_id != shape.run_id:
             return f"for run {r.run_id}, not this run's"
-        if r.ok and (r.per_step_shape != (shape.n_steps,)
-                     or r.via_point_error_shape != (shape.n_via_points, shape.n_joints)):
-            return (f"result {r.batch}/{r.index} has per_step {r.per_step_shape} and via_point_error "
-                    f"{r.via_point_error_shape}, expected ({shape.n_steps},) and ({shape.n_via_points}, "
-                    f"{shape.n_joints})")
-        if r.ok and not r.has_execution and r.batch == self.batch and 0 <= r.index < len(self._keep) \
-                and self._keep[r.index]:
+        if not r.ok:
+            return ""
+        claims = r.arms or (ArmShape(-1, r.per_step_shape, r.via_point_error_shape, r.has_execution),)
+        for a in claims:
+            if a.per_step_shape != (shape.n_steps,) or a.via_point_error_shape != (shape.n_via_points, shape.n_joints):
+                return (f"result {r.batch}/{r.index}{'' if a.arm < 0 else f' arm {a.arm}'} has per_step "
+                        f"{a.per_step_shape} and via_point_error {a.via_point_error_shape}, expected "
+                        f"({shape.n_steps},) and ({shape.n_via_points}, {shape.n_joints})")
+        if r.batch != self.batch or not 0 <= r.index < len(self._keep):
+            return ""  # late or unknown: counted as such by on_result
+        arms, job_arms = tuple(a.arm for a in r.arms), self._arms[r.index]
+        if arms != job_arms:
+            return (f"result {r.batch}/{r.index} reports arms {list(arms) or 'none'}, expected its job's "
+                    f"{list(job_arms) or 'none'}")
+        if self._keep[r.index] and not all(a.has_execution for a in claims):
             return f"result {r.batch}/{r.index} without the execution asked for"
         return ""
 
@@ -607,15 +662,20 @@ class Dispatcher:
         return sorted(w for w, s in self.workers.items() if s.alive and s.numeric_class is None)
 
     # -------------------------------------------------------------- batches
-    def start_batch(self, batch: int, n: int, now: float, keep: Sequence[bool] | None = None) -> list:
+    def start_batch(self, batch: int, n: int, now: float, keep: Sequence[bool] | None = None,
+                    arms: Sequence[Sequence[int]] | None = None) -> list:
         """A new batch of ``n`` roll-outs (indices 0..n-1); results of earlier ones are late.
-        ``keep``: which of them must come back with their execution (rule 7)."""
+        ``keep``: which of them must come back with their execution; ``arms``: each job's
+        arms of the task's ensemble, () for a roll-out on the task's own arm (rule 7)."""
         self.batch = batch
         self._n = n
         self._keep = [False] * n if keep is None else [bool(k) for k in keep]
+        self._arms = [()] * n if arms is None else [tuple(int(i) for i in a) for a in arms]
         self._requeued = []
         if len(self._keep) != n:
             raise ValueError(f"keep has {len(self._keep)} flags for {n} roll-outs")
+        if len(self._arms) != n:
+            raise ValueError(f"arms has {len(self._arms)} entries for {n} roll-outs")
         self._results = [None] * n
         self._done = [False] * n
         self._attempts = [0] * n

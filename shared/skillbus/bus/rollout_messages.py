@@ -32,7 +32,7 @@ from skillbus.bus.schema import (
 from skillbus.robot.model import N_JOINTS
 from skillbus.robot.profiles import PROFILES, STOP_REASONS, ProtectiveStop
 
-__all__ = ["Credit", "Job", "Result", "Status", "TaskBlob"]
+__all__ = ["ArmResult", "Credit", "Job", "Result", "Status", "TaskBlob"]
 
 
 @dataclass(frozen=True)
@@ -75,6 +75,10 @@ class Job:
 
     ``batch`` numbers the learner's evaluations within the run, ``index`` the roll-out
     within the batch, ``attempt`` its dispatch (0 first, +1 per re-dispatch).
+    ``arms``: indices into the task's ensemble (``Task.arms``, skillbus.task.uncertainty),
+    distinct and ascending: the weights are rolled out on each of these arms and the
+    result holds one outcome per arm (:attr:`Result.arms`); () (absent on the wire): one
+    roll-out on the task's own arm.
     """
 
     TYPE: ClassVar[str] = "job"
@@ -85,9 +89,10 @@ class Job:
     task_digest: str
     weights: np.ndarray
     keep_execution: bool = False
+    arms: tuple[int, ...] = ()
 
     def to_wire(self) -> dict:
-        return {
+        d = {
             "run_id": self.run_id,
             "batch": self.batch,
             "index": self.index,
@@ -96,6 +101,9 @@ class Job:
             "weights": pack_array(self.weights),
             "keep_execution": self.keep_execution,
         }
+        if self.arms:  # optional: absent for a roll-out on the task's own arm
+            d["arms"] = [int(i) for i in self.arms]
+        return d
 
     @classmethod
     def from_wire(cls, d: dict) -> Job:
@@ -107,7 +115,21 @@ class Job:
             task_digest=_str(d, "task_digest", _DIGEST),
             weights=unpack_array(_get(d, "weights"), "weights", 1, LIMITS.max_weights),
             keep_execution=_bool(d, "keep_execution"),
+            arms=_arm_indices(d["arms"]) if "arms" in d else (),
         )
+
+
+def _arm_indices(value: Any) -> tuple[int, ...]:
+    """A job's 'arms': 1 to max_arms distinct ascending integers in [0, max_arms)."""
+    n = LIMITS.max_arms
+    if not isinstance(value, list) or not 1 <= len(value) <= n:
+        raise MessageError(f"field 'arms' must be a list of 1 to {n} arm indices")
+    for v in value:
+        if isinstance(v, bool) or not isinstance(v, int) or not 0 <= v < n:
+            raise MessageError(f"field 'arms' holds {v!r}, expected arm indices, integers in [0, {n - 1}]")
+    if any(a >= b for a, b in zip(value, value[1:], strict=False)):
+        raise MessageError(f"field 'arms' is {value!r}, expected distinct indices in ascending order")
+    return tuple(value)
 
 
 EXECUTION_FIELDS = ("t", "q_commanded", "q", "qd", "qdd", "torque")
@@ -118,7 +140,9 @@ class Result:
     """Worker -> learner of ``run_id``: the outcome of one job.
 
     ``ok`` false means the job could not be rolled out; ``error`` says why and the
-    arrays are empty.
+    arrays are empty. The answer to a job with ``arms`` holds one :class:`ArmResult` per
+    arm in ``arms``, in the job's order, and its own roll-out fields are empty (as an
+    error result's); ``rollout_seconds`` is then the time of all of them.
     """
 
     TYPE: ClassVar[str] = "result"
@@ -137,6 +161,7 @@ class Result:
     execution: dict | None = None
     stop: ProtectiveStop | None = None
     held_seconds: float = 0.0
+    arms: tuple[ArmResult, ...] = ()
 
     def to_wire(self) -> dict:
         d = {
@@ -152,36 +177,21 @@ class Result:
             "via_point_error": pack_array(self.via_point_error),
             "tracking_error": float(self.tracking_error),
             "rollout_seconds": float(self.rollout_seconds),
-            "execution": None
-            if self.execution is None
-            else {k: pack_array(self.execution[k]) for k in EXECUTION_FIELDS},
+            "execution": _pack_execution(self.execution),
         }
         if self.stop is not None:  # optional: absent when the roll-out ran to its end
             d["stop"] = self.stop.to_dict()
         if self.held_seconds > 0.0:  # optional: absent when the worker started the job at once
             d["held_seconds"] = float(self.held_seconds)
+        if self.arms:  # optional: the answer to a job with arms
+            d["arms"] = [a.to_wire() for a in self.arms]
         return d
 
     @classmethod
     def from_wire(cls, d: dict) -> Result:
         ok = _bool(d, "ok")
-        parts = _get(d, "parts")
-        if not isinstance(parts, dict) or len(parts) > 16:
-            raise MessageError("field 'parts' must be a map of at most 16 named costs")
-        clean_parts = {}
-        for k in parts:
-            if not isinstance(k, str) or len(k) > 64:
-                raise MessageError("field 'parts' has a key that is not a short string")
-            clean_parts[k] = _float(parts, k)
-        execution = _get(d, "execution")
-        if execution is not None:
-            if not isinstance(execution, dict) or set(execution) != set(EXECUTION_FIELDS):
-                raise MessageError(f"field 'execution' must be null or a map of {', '.join(EXECUTION_FIELDS)}")
-            execution = {
-                k: unpack_array(execution[k], f"execution.{k}", 1 if k == "t" else 2, LIMITS.max_steps * N_JOINTS)
-                for k in EXECUTION_FIELDS
-            }
-        return cls(
+        parts, execution = _parts(d), _execution(d)
+        result = cls(
             run_id=_str(d, "run_id", _ID),
             batch=_int(d, "batch"),
             index=_int(d, "index", 0, 1_000_000),
@@ -190,14 +200,105 @@ class Result:
             ok=ok,
             error=_str(d, "error"),
             per_step=unpack_array(_get(d, "per_step"), "per_step", 1, LIMITS.max_steps),
-            parts=clean_parts,
+            parts=parts,
             via_point_error=unpack_array(_get(d, "via_point_error"), "via_point_error", 2, N_JOINTS * 1000),
             tracking_error=_float(d, "tracking_error"),
             rollout_seconds=_float(d, "rollout_seconds"),
             execution=execution,
             stop=_stop(d.get("stop")),
             held_seconds=_held(d),
+            arms=_arm_results(d["arms"]) if "arms" in d else (),
         )
+        if "arms" in d and not (ok and result.per_step.size == 0 and not result.parts
+                                and result.via_point_error.size == 0 and result.tracking_error == 0.0
+                                and result.execution is None and result.stop is None):
+            raise MessageError("a result with 'arms' must be ok, with its own per_step, parts, via_point_error, "
+                               "tracking_error, execution and stop empty (each arm's are in 'arms')")
+        return result
+
+
+@dataclass(frozen=True)
+class ArmResult:
+    """One arm's outcome in the answer to a job with ``arms`` (:attr:`Result.arms`): the
+    roll-out fields of a :class:`Result`, and ``arm``, its index in the task's ensemble."""
+
+    arm: int
+    per_step: np.ndarray
+    parts: dict
+    via_point_error: np.ndarray
+    tracking_error: float
+    execution: dict | None = None
+    stop: ProtectiveStop | None = None
+
+    def to_wire(self) -> dict:
+        d = {
+            "arm": int(self.arm),
+            "per_step": pack_array(self.per_step),
+            "parts": {k: float(v) for k, v in self.parts.items()},
+            "via_point_error": pack_array(self.via_point_error),
+            "tracking_error": float(self.tracking_error),
+            "execution": _pack_execution(self.execution),
+        }
+        if self.stop is not None:
+            d["stop"] = self.stop.to_dict()
+        return d
+
+    @classmethod
+    def from_wire(cls, d: Any, where: str = "arms[]") -> ArmResult:
+        if not isinstance(d, dict):
+            raise MessageError(f"field '{where}' must be a map (arm, per_step, parts, via_point_error, "
+                               "tracking_error, execution, stop)")
+        unknown = sorted(str(k) for k in d if k not in _ARM_KEYS)
+        if unknown:
+            raise MessageError(f"unknown field {unknown[0]!r} in '{where}'")
+        return cls(
+            arm=_int(d, "arm", 0, LIMITS.max_arms - 1),
+            per_step=unpack_array(_get(d, "per_step"), f"{where}.per_step", 1, LIMITS.max_steps),
+            parts=_parts(d),
+            via_point_error=unpack_array(_get(d, "via_point_error"), f"{where}.via_point_error", 2, N_JOINTS * 1000),
+            tracking_error=_float(d, "tracking_error"),
+            execution=_execution(d),
+            stop=_stop(d.get("stop")),
+        )
+
+
+_ARM_KEYS = frozenset({"arm", "per_step", "parts", "via_point_error", "tracking_error", "execution", "stop"})
+
+
+def _arm_results(value: Any) -> tuple[ArmResult, ...]:
+    """A result's 'arms': 1 to max_arms arm outcomes (the message's size bounds their total)."""
+    n = LIMITS.max_arms
+    if not isinstance(value, list) or not 1 <= len(value) <= n:
+        raise MessageError(f"field 'arms' must be a list of 1 to {n} arm results")
+    return tuple(ArmResult.from_wire(v, f"arms[{i}]") for i, v in enumerate(value))
+
+
+def _pack_execution(execution: dict | None) -> dict | None:
+    return None if execution is None else {k: pack_array(execution[k]) for k in EXECUTION_FIELDS}
+
+
+def _parts(d: dict) -> dict:
+    """The 'parts' map of a Result or an ArmResult."""
+    parts = _get(d, "parts")
+    if not isinstance(parts, dict) or len(parts) > 16:
+        raise MessageError("field 'parts' must be a map of at most 16 named costs")
+    clean_parts = {}
+    for k in parts:
+        if not isinstance(k, str) or len(k) > 64:
+            raise MessageError("field 'parts' has a key that is not a short string")
+        clean_parts[k] = _float(parts, k)
+    return clean_parts
+
+
+def _execution(d: dict) -> dict | None:
+    """The 'execution' of a Result or an ArmResult: null, or its six arrays."""
+    execution = _get(d, "execution")
+    if execution is None:
+        return None
+    if not isinstance(execution, dict) or set(execution) != set(EXECUTION_FIELDS):
+        raise MessageError(f"field 'execution' must be null or a map of {', '.join(EXECUTION_FIELDS)}")
+    return {k: unpack_array(execution[k], f"execution.{k}", 1 if k == "t" else 2, LIMITS.max_steps * N_JOINTS)
+            for k in EXECUTION_FIELDS}
 
 
 def _held(d: dict) -> float:

@@ -39,6 +39,7 @@ class Limits:
     max_string: int = 512
     max_demo_samples: int = 600_001  # 20 minutes at 500 Hz, both ends included
     max_demos_per_message: int = 1000
+    max_arms: int = 64  # arms of an ensemble in one job (skillbus.task.uncertainty.MAX_ARMS)
 
 
 LIMITS = Limits()

@@ -31,6 +31,7 @@ _FACE = {
     "PoseCheck": "check",
     "RolloutResult": "rollout",
     "TaskCheck": "check",
+    "arms_fingerprint": "rollout",
     "check_finite": "rollout",
     "check_task": "check",
     "combine": "ensemble",

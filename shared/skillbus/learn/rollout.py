@@ -15,6 +15,7 @@ from __future__ import annotations
 import functools
 import hashlib
 from collections import OrderedDict
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Protocol
 
@@ -27,7 +28,8 @@ from skillbus.robot.sim import Execution, UR5Sim
 from skillbus.task.costs import CostResult, via_point_cost
 from skillbus.task.spec import Task
 
-__all__ = ["RolloutResult", "Solver", "rollout", "commanded_trajectory", "simulator", "fingerprint", "check_finite"]
+__all__ = ["RolloutResult", "Solver", "rollout", "commanded_trajectory", "simulator", "fingerprint",
+           "arms_fingerprint", "check_finite"]
 
 _SIMULATORS: OrderedDict[SimConfig, UR5Sim] = OrderedDict()
 #: Simulators a process keeps (an ensemble's arms each need one); the least recently used
@@ -97,7 +99,24 @@ def check_finite(r: RolloutResult) -> None:
 def fingerprint(r: RolloutResult) -> str:
     """SHA-256 of a roll-out's numbers (cost per step and parts, via-point errors, tracking
     error, protective stop): equal fingerprints, bit-identical results. The learner's trust
-    checks compare these (skillbus.bus.dispatch)."""
+    checks compare these (skillbus.bus.dispatch). A result combined from an ensemble's arms
+    (``r.arms``) covers each arm's fingerprint too; one of a single arm is just its own."""
+    h = _numbers_hash(r)
+    if r.arms:
+        h.update(arms_fingerprint(r.arms).encode())
+    return h.hexdigest()
+
+
+def arms_fingerprint(arms: Sequence[RolloutResult]) -> str:
+    """SHA-256 of the roll-outs of one weight vector on several arms (a job with arms), in
+    their order: each arm's :func:`fingerprint`; equal fingerprints, bit-identical arms."""
+    h = hashlib.sha256(b"arms")
+    for r in arms:
+        h.update(fingerprint(r).encode())
+    return h.hexdigest()
+
+
+def _numbers_hash(r: RolloutResult):
     h = hashlib.sha256()
     for arr in (r.cost.per_step, r.cost.via_point_error):
         a = np.ascontiguousarray(np.asarray(arr, dtype="<f8"))
@@ -106,7 +125,7 @@ def fingerprint(r: RolloutResult) -> str:
     h.update(repr(sorted((k, float(v).hex()) for k, v in r.cost.parts.items())).encode())
     h.update(float(r.tracking_error).hex().encode())
     h.update(repr(None if r.stop is None else sorted(r.stop.to_dict().items())).encode())
-    return h.hexdigest()
+    return h
 
 
 @functools.lru_cache(maxsize=16)
