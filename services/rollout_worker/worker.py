@@ -5,7 +5,8 @@
 
 A worker announces itself with a liveliness token, tells the learners how many roll-outs
 it can take (a credit), and evaluates the jobs it is sent with the same roll-out function
-as the in-process learner. It keeps nothing that matters: a cache of loaded simulators
+as the in-process learner (a job with arms: on each of those arms of the task's ensemble,
+answered in one result). It keeps nothing that matters: a cache of loaded simulators
 and of tasks fetched by digest. Killing it at any moment loses no roll-out: the learner
 sees its token vanish and sends its job to another worker.
 
