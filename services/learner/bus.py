@@ -484,7 +484,7 @@ class BusEvaluator:
         on the workers: the results are combined from the same per-arm roll-outs."""
         if self.task.uncertainty is None:
             return [(c, ()) for c in range(len(keep))]
-        n_arms, n_steps = self.task.uncertainty.arms, self.task.n_steps
+        n_arms, n_steps = len(self.task.arms), self.task.n_steps
         jobs = []
         for c, k in enumerate(keep):
             # One arm's share of a result: per_step, via-point errors, and the execution's 31 values a step.
@@ -499,7 +499,7 @@ class BusEvaluator:
         from skillbus.learn.ensemble import combine
 
         assert self.task.uncertainty is not None
-        per_arm: list[list] = [[None] * self.task.uncertainty.arms for _ in range(n)]
+        per_arm: list[list] = [[None] * len(self.task.arms) for _ in range(n)]
         for (c, arms), rolled in zip(self._jobs, results, strict=True):
             for i, r in zip(arms, rolled, strict=True):
                 per_arm[c][i] = r

@@ -241,7 +241,7 @@ class _Worker:
     def _roll(self, job: Job, arrived: float | None) -> None:
         try:
             task = self._task(job.task_digest)
-            n_arms = 0 if task.uncertainty is None else task.uncertainty.arms
+            n_arms = len(task.arms)
             wrong = self.book.check(job, task.n_weights, task.name, n_arms)
             if wrong is not None:
                 raise MessageError(wrong)

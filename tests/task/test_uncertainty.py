@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -60,7 +61,7 @@ def test_the_table_is_parsed_kept_in_the_digest_and_drawn_within_its_ranges():
     # Another seed, another size: held-out arms (for a transfer report).
     held = task.uncertainty.draw(task.sim, arms=5, seed=99)
     assert len(held) == 5 and not set(held) & set(arms)
-    corners = task.uncertainty.corners(task.sim)
+    corners = task.uncertainty.corners_of(task.sim)
     assert len(corners) == 32  # five parameters, each at its two ends
     assert {c.payload_mass for c in corners} == {0.0, 2.0}
 
@@ -179,10 +180,67 @@ def test_transfer_reports_a_runs_skill_on_held_out_arms_and_records_it(tmp_path)
     final = next(p for p in report["policies"] if p["policy"] == "final")
     # The same numbers as rolling the final weights out on those arms here.
     task = parse_task(BASE + "[uncertainty]\narms = 4\nseed = 5\nservo_lag = [-3.0, 3.0]\n", profile="ur5-cb3")
-    held = list(task.uncertainty.draw(task.sim, arms=2, seed=report["seed"])) + list(task.uncertainty.corners(task.sim))
+    held = list(task.uncertainty.draw(task.sim, arms=2, seed=report["seed"])) + list(task.uncertainty.corners_of(task.sim))
     weights = RunFolder(run).read_result()["weights"]
     errors = [rollout(task.on_arm(a), weights).cost.max_via_point_error for a in held]
     assert final["worst"] == max(errors) and final["median"] == float(np.median(errors))
     assert final["arms"] == 4 and "final" in format_transfer(run, report)
     with pytest.raises(Exception, match="has no \\[uncertainty\\] table"):
         transfer(run)
+
+
+def test_corners_join_the_ensemble_when_asked():
+    task = task_with("[uncertainty]\narms = 3\ncorners = true\nservo_lag = [-3.0, 3.0]\npayload_mass = [0.0, 2.0]\n"
+                     "command_delay_cycles = [1, 1]\n")  # a point range has no corners
+    u = task.uncertainty
+    assert (u.n_corners, u.size, len(task.arms)) == (4, 7, 7)
+    assert task.arms[:3] == u.draw(task.sim) and task.arms[3:] == u.corners_of(task.sim)
+    assert task.to_dict()["uncertainty"]["corners"] is True
+    assert "corners" not in task_with().to_dict()["uncertainty"]  # off: the table's digest as without the key
+    with pytest.raises(TaskError, match="make 72 arms, more than 64"):
+        task_with("[uncertainty]\narms = 8\ncorners = true\nservo_lag = [-1.0, 1.0]\npayload_mass = [0.0, 2.0]\n"
+                  "friction_scale = [0.5, 2.0]\nfriction_compensation = [0.8, 1.0]\npayload_com_z = [0.0, 0.1]\n"
+                  "servo_bandwidth = [20.0, 30.0]\n")
+
+
+ROBUST = BASE.replace("[learner]", "[learner]\nilc_speed_scales = [1.0, 0.5, 0.3]\nilc_steps_per_scale = 2\n") + """
+[uncertainty]
+arms = 2
+seed = 4
+objective = "worst"
+corners = true
+servo_lag = [-3.0, 3.0]
+"""
+
+
+def test_ilc_with_passage_speeds_resumes_bit_identically():
+    from skillbus.learn.loop import learn
+
+    task = parse_task(ROBUST, profile="ur5-cb3")
+    checkpoints: list[dict] = []
+    full = learn(task, "ilc", 0, max_updates=5, on_checkpoint=checkpoints.append)
+    assert full.curve[-1]["update"] >= 3
+    resumed = learn(task, "ilc", 0, max_updates=5, resume=checkpoints[3])
+    assert np.array_equal(resumed.weights, full.weights)
+    assert "passage" in checkpoints[3]["learner"]
+
+
+def test_bad_passage_speeds_are_refused():
+    for scales, message in (("[0.5, 1.0]", "fastest first"), ("[1.5]", "fractions in (0, 1]"), ("0.5", "a list")):
+        with pytest.raises(TaskError, match=re.escape(message)):
+            parse_task(BASE.replace("[learner]", f"[learner]\nilc_speed_scales = {scales}\n"), profile="ur5-cb3")
+
+
+def test_ensemble_ilc_beats_nominal_ilc_on_held_out_arms():
+    from skillbus.learn.loop import learn
+
+    nominal = learn(parse_task(BASE, profile="ur5-cb3"), "ilc", 0, max_updates=4)
+    task = parse_task(ROBUST, profile="ur5-cb3")
+    robust = learn(task, "ilc", 0, max_updates=8)
+    held = list(task.uncertainty.draw(task.sim, arms=4, seed=99)) + list(task.uncertainty.corners_of(task.sim))
+
+    def worst(weights) -> float:
+        return max(rollout(task.on_arm(a), weights).cost.max_via_point_error for a in held)
+
+    nominal_worst, robust_worst = worst(nominal.weights), worst(robust.weights)
+    assert robust_worst < 0.8 * nominal_worst, (robust_worst, nominal_worst)

@@ -64,8 +64,8 @@ def combine(task: Task, arms: Sequence[RolloutResult]) -> RolloutResult:
     u = task.uncertainty
     if u is None:
         raise ValueError(f"task '{task.name}' has no [uncertainty]: nothing to combine")
-    if len(arms) != u.arms:
-        raise ValueError(f"{len(arms)} arm results for task '{task.name}', expected its {u.arms} arms")
+    if len(arms) != u.size:
+        raise ValueError(f"{len(arms)} arm results for task '{task.name}', expected its {u.size} arms")
     order = rank(task, arms)
     share = sorted(order[: u.worst_share])  # averaged in arm order: the same bits whatever the ranking's ties
     per_step = np.mean(np.stack([arms[i].cost.per_step for i in share]), axis=0)

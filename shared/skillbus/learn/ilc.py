@@ -70,6 +70,21 @@ class ILC:
     - via-points whose errors couple strongly (two close in time): J is then a full
       matrix, and a scalar L may not contract all its directions.
 
+    Passage speed (``ilc_speed_scales``, for tasks with an ensemble of arms). On an arm
+    whose servo lag differs from the model's by d, the executed via-point is off by
+    about v d, v the joint velocity there: a passage at 0.54 rad/s misses by 0.5 mrad
+    per ms of lag, which no shift of the target removes for every arm at once. With
+    scales, the policy is also conditioned on the velocity at each via-point, s times
+    the velocity of the nominal policy (the positions-only conditioning of the task's
+    via-points), Eq. 15 with the basis derivative and std 1e-3 rad/s. ILC runs at the
+    first (fastest) scale; a scale whose roll-out meets the task's tolerance on the
+    worst arm (``worst_errors`` of :meth:`tell`) is kept and refined; a scale that still
+    misses it after ``ilc_steps_per_scale`` updates hands its target on to the next
+    scale. When every scale missed, ILC returns to the scale of lowest cost (the
+    ensemble's objective: smoothness against the via-point term, the task's weights)
+    and stays there. So the speed is chosen by the task's tolerance and objective, not
+    by hand, within ``len(scales) * ilc_steps_per_scale`` updates of search.
+
     The rng is unused: ILC is deterministic. ``sigma`` is 0.
 
     Parameters
@@ -87,6 +102,8 @@ class ILC:
 
     name = "ilc"
     overlap_evaluation = False
+    #: tell() takes the worst arm's error of each roll-out (learn.loop passes it).
+    uses_worst_errors = True
 
     def __init__(
         self,
@@ -112,6 +129,17 @@ class ILC:
         #: max|e| of the last update's roll-out (None before the first).
         self.last_error: float | None = None
         self._mean, self._gain_matrix, self._held = _ilc_conditioning(promp, self.via_points, params.ilc_prior)
+        self.scales = tuple(float(v) for v in params.ilc_speed_scales)
+        #: The scale in use (an index into ``scales``), its updates so far, whether the search is over,
+        #: and the (scale index, cost, targets) each scale that missed the tolerance ended with.
+        self.scale_index = 0
+        self.steps_at_scale = 0
+        self.settled = False
+        self.tried: list[tuple[int, float, list]] = []
+        if self.scales:
+            nominal = self._mean + self._gain_matrix @ np.concatenate([self.targets.reshape(-1), self._held])
+            self._mean, self._gain_matrix, self._held, self._velocity = _passage_conditioning(
+                promp, self.via_points, params.ilc_prior, nominal)
         self._command = self.policy(self.targets)
         self._pending = False
 
@@ -132,6 +160,8 @@ class ILC:
         weights : array, shape (n_weights,)
         """
         y = np.concatenate([np.asarray(targets, dtype=float).reshape(-1), self._held])
+        if self.scales:
+            y = np.concatenate([y, self.scales[self.scale_index] * self._velocity])
         return self._mean + self._gain_matrix @ y
 
     def ask(self) -> np.ndarray:
@@ -141,7 +171,8 @@ class ILC:
         self._pending = True
         return self._command[None, :].copy()
 
-    def tell(self, per_step_costs: np.ndarray, via_point_errors: np.ndarray | None = None) -> np.ndarray:
+    def tell(self, per_step_costs: np.ndarray, via_point_errors: np.ndarray | None = None,
+             worst_errors: np.ndarray | None = None) -> np.ndarray:
         """Move the target against the executed via-point error.
 
         Parameters
@@ -149,7 +180,11 @@ class ILC:
         per_step_costs : array, shape (1, n_steps)
             Checked, not used.
         via_point_errors : array, shape (1, n_via_points, n_joints)
-            Executed minus desired position at each via-point (rad). Required.
+            Executed minus desired position at each via-point (rad); on an ensemble, the
+            error it corrects for (skillbus.learn.ensemble). Required.
+        worst_errors : array, shape (1,), optional
+            The roll-out's largest absolute via-point error over the arms (default:
+            max|via_point_errors|); the passage-speed search reads it.
 
         Returns
         -------
@@ -176,19 +211,44 @@ class ILC:
             self.n_gain_halvings += 1
         self.targets = self.targets - self.gain * error  # y*_{k+1} = y*_k - L e_k
         self.last_error = size
+        if self.scales:
+            worst = size if worst_errors is None else float(np.asarray(worst_errors, dtype=float).reshape(-1)[0])
+            self._next_scale(float(costs.sum()), worst)
         self._command = self.policy(self.targets)
         self.weights = self._command.copy()
         self.n_updates += 1
         self._pending = False
         return self.weights.copy()
 
+    def _next_scale(self, cost: float, worst: float) -> None:
+        """The passage-speed search after an update at the current scale (the class docstring)."""
+        self.steps_at_scale += 1
+        tolerance = self.params.tolerance
+        if self.settled or (tolerance > 0 and worst <= tolerance) or self.steps_at_scale < self.params.ilc_steps_per_scale:
+            return
+        self.tried.append((self.scale_index, cost, self.targets.tolist()))
+        if self.scale_index + 1 < len(self.scales):
+            self.scale_index += 1
+        else:  # every scale missed: back to the cheapest, and stay
+            best, _, targets = min(self.tried, key=lambda t: (t[1], t[0]))
+            self.scale_index = best
+            self.targets = np.array(targets, dtype=float)
+            self.settled = True
+        self.steps_at_scale = 0
+        self.gain = float(self.params.ilc_gain)  # a new scale is a new plant: the halvings start again
+        self.last_error = None
+
     def state(self) -> dict:
         """Everything needed to continue exactly where this learner is (JSON-safe)."""
         if self._pending:
             raise RuntimeError("state() between ask() and tell(): the pending roll-out would be lost")
-        return {"weights": self.weights.tolist(), "targets": self.targets.tolist(), "gain": self.gain,
-                "n_gain_halvings": self.n_gain_halvings, "last_error": self.last_error,
-                "n_updates": self.n_updates}
+        state = {"weights": self.weights.tolist(), "targets": self.targets.tolist(), "gain": self.gain,
+                 "n_gain_halvings": self.n_gain_halvings, "last_error": self.last_error,
+                 "n_updates": self.n_updates}
+        if self.scales:
+            state["passage"] = {"scale_index": self.scale_index, "steps_at_scale": self.steps_at_scale,
+                                "settled": self.settled, "tried": [list(t) for t in self.tried]}
+        return state
 
     def restore(self, state: dict) -> None:
         """Continue from :meth:`state`: the same next roll-outs, bit for bit."""
@@ -204,19 +264,21 @@ class ILC:
         self.n_gain_halvings = int(state["n_gain_halvings"])
         self.last_error = None if state["last_error"] is None else float(state["last_error"])
         self.n_updates = int(state["n_updates"])
+        if self.scales:
+            passage = state["passage"]
+            self.scale_index = int(passage["scale_index"])
+            self.steps_at_scale = int(passage["steps_at_scale"])
+            self.settled = bool(passage["settled"])
+            self.tried = [(int(i), float(c), t) for i, c, t in passage["tried"]]
         self._command = self.policy(self.targets)
         self._pending = False
 
 
-def _ilc_conditioning(promp: ProMP, via_points: Sequence[ViaPoint], prior: str):
-    """(mean, G, held) with policy(y*) = mean + G @ concat(y*, held): Eq. 15 as a linear map.
-
-    The observations are the via-points' positions (targets y*, their std) and, for the
-    "min-acceleration" prior, the start and goal positions and velocities of the
-    imitation mean (``held``, std 1e-6), so that the correction leaves the ends alone.
-    """
+def _ilc_prior(promp: ProMP, via_points: Sequence[ViaPoint], prior: str):
+    """(cov, H, noise): the prior ILC conditions and its observations, the via-points'
+    positions and, for the "min-acceleration" prior, the start and goal positions and
+    velocities (std 1e-6)."""
     basis, n_joints, nb = promp.basis, promp.n_joints, promp.basis.n_basis
-    mean = np.asarray(promp.mean, dtype=float)
     H = promp.observation_matrix([v.time for v in via_points])
     noise = [np.full(n_joints, v.std**2) for v in via_points]
     if prior == "promp":
@@ -235,11 +297,46 @@ def _ilc_conditioning(promp: ProMP, via_points: Sequence[ViaPoint], prior: str):
             phi = basis(ends, derivative)
             H = np.hstack([H, *[block_basis(row, n_joints) for row in phi]])
             noise += [np.full(n_joints, 1e-12)] * len(ends)
-    held = H[:, len(via_points) * n_joints :].T @ mean
+    return cov, H, noise
+
+
+def _ilc_conditioning(promp: ProMP, via_points: Sequence[ViaPoint], prior: str):
+    """(mean, G, held) with policy(y*) = mean + G @ concat(y*, held): Eq. 15 as a linear map.
+
+    The observations are the via-points' positions (targets y*, their std) and, for the
+    "min-acceleration" prior, the start and goal positions and velocities of the
+    imitation mean (``held``, std 1e-6), so that the correction leaves the ends alone.
+    """
+    mean = np.asarray(promp.mean, dtype=float)
+    cov, H, noise = _ilc_prior(promp, via_points, prior)
+    held = H[:, len(via_points) * promp.n_joints :].T @ mean
     S = np.diag(np.concatenate(noise)) + H.T @ cov @ H
     gain = np.linalg.solve(S, (cov @ H).T).T  # Sigma H S^-1
     # policy(y) = mean + gain (y - H^T mean) = (mean - gain H^T mean) + gain y
     return mean - gain @ (H.T @ mean), gain, held
+
+
+#: Std (rad/s) of the velocity observations of the passage-speed search.
+PASSAGE_VELOCITY_STD = 1e-3
+
+
+def _passage_conditioning(promp: ProMP, via_points: Sequence[ViaPoint], prior: str, nominal: np.ndarray):
+    """(mean, G, held, velocity): :func:`_ilc_conditioning` with the velocity at each
+    via-point observed as well, policy(y*, s) = mean + G @ concat(y*, held, s * velocity),
+    ``velocity`` that of the weights ``nominal`` at the via-points (stacked per via-point, per joint)."""
+    n_joints = promp.n_joints
+    times = np.array([v.time for v in via_points])
+    phi1 = promp.basis(times, 1)
+    Hv = np.hstack([block_basis(row, n_joints) for row in phi1])
+    velocity = Hv.T @ np.asarray(nominal, dtype=float)
+    cov, H, noise = _ilc_prior(promp, via_points, prior)
+    prior_mean = np.asarray(promp.mean, dtype=float)
+    held = H[:, len(via_points) * n_joints :].T @ prior_mean  # the ends, as without the velocities
+    H = np.hstack([H, Hv])
+    noise = noise + [np.full(n_joints, PASSAGE_VELOCITY_STD**2)] * len(via_points)
+    S = np.diag(np.concatenate(noise)) + H.T @ cov @ H
+    gain = np.linalg.solve(S, (cov @ H).T).T
+    return prior_mean - gain @ (H.T @ prior_mean), gain, held, velocity
 
 
 def promp_prior_scale(promp: ProMP) -> float:

@@ -74,7 +74,7 @@ def transfer(run: str | Path, arms: int = 50, seed: int | None = None, corners: 
         raise UsageError(f"{uncertainty_from}: profile {source.sim.profile} with {source.n_steps} steps, expected "
                          f"the run's profile {task.sim.profile} with {task.n_steps}")
     draw_seed = u.seed + HELD_OUT_SEED_OFFSET if seed is None else seed
-    held = list(u.draw(task.sim, arms=arms, seed=draw_seed)) + (list(u.corners(task.sim)) if corners else [])
+    held = list(u.draw(task.sim, arms=arms, seed=draw_seed)) + (list(u.corners_of(task.sim)) if corners else [])
     policies = {"final": result["weights"], "imitation": result["initial_weights"]}
     if "best_weights" in result:
         policies["best"] = result["best_weights"]

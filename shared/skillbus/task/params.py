@@ -86,6 +86,14 @@ class LearnerParams:
     pibb_min_std : float
         PI^BB: lower bound (rad) on the square root of every eigenvalue of Sigma, so the
         exploration never collapses (>= 0; 0 disables the bound).
+    ilc_speed_scales : tuple of float
+        ILC: passage speeds to try, as fractions of the nominal skill's joint velocity at
+        the via-points, fastest first, each in (0, 1]; () (the default): the via-points'
+        positions only. With scales, ILC also conditions the velocity at each via-point
+        (Eq. 15 with the basis derivative) and keeps the fastest scale whose worst error
+        meets ``tolerance``, else the scale of lowest cost (see :class:`~skillbus.learn.ilc.ILC`).
+    ilc_steps_per_scale : int
+        ILC with scales: updates spent at a scale that misses the tolerance before the next.
     """
 
     n_rollouts: int = 10
@@ -103,6 +111,8 @@ class LearnerParams:
     ilc_prior: str = "min-acceleration"
     pibb_covariance_rate: float = 0.1
     pibb_min_std: float = 1e-4
+    ilc_speed_scales: tuple[float, ...] = ()
+    ilc_steps_per_scale: int = 3
 
     def __post_init__(self) -> None:
         if not (isinstance(self.n_rollouts, int) and self.n_rollouts >= 2):
@@ -145,6 +155,15 @@ class LearnerParams:
         if not (_is_real(self.pibb_min_std) and np.isfinite(self.pibb_min_std) and self.pibb_min_std >= 0):
             raise ValueError(f"learner.pibb_min_std is {self.pibb_min_std!r}, expected a number >= 0 (rad)")
 
+        scales = self.ilc_speed_scales
+        if not (isinstance(scales, tuple) and all(_is_real(v) and 0.0 < v <= 1.0 for v in scales)
+                and list(scales) == sorted(scales, reverse=True) and len(set(scales)) == len(scales)
+                and len(scales) <= 16):
+            raise ValueError(f"learner.ilc_speed_scales is {list(scales) if isinstance(scales, tuple) else scales!r}, "
+                             "expected at most 16 distinct fractions in (0, 1], fastest first")
+        if not (isinstance(self.ilc_steps_per_scale, int) and 1 <= self.ilc_steps_per_scale <= 100):
+            raise ValueError(f"learner.ilc_steps_per_scale is {self.ilc_steps_per_scale!r}, expected 1 to 100")
+
     @classmethod
     def field_names(cls) -> tuple[str, ...]:
         return tuple(f.name for f in fields(cls))
@@ -154,11 +173,15 @@ class LearnerParams:
         differ from their defaults, so a v0.1 task keeps the digest it had (its run
         folders still resume)."""
         defaults = {f.name: f.default for f in fields(self)}
-        return {k: v for k, v in asdict(self).items() if k not in _AFTER_V01 or v != defaults[k]}
+        out = {k: v for k, v in asdict(self).items() if k not in _AFTER_V01 or v != defaults[k]}
+        if "ilc_speed_scales" in out:
+            out["ilc_speed_scales"] = list(out["ilc_speed_scales"])
+        return out
 
 
 #: Fields added after v0.1: at their defaults a task reads as v0.1 wrote it.
-_AFTER_V01 = ("exploration", "tolerance", "ilc_gain", "ilc_prior", "pibb_covariance_rate", "pibb_min_std")
+_AFTER_V01 = ("exploration", "tolerance", "ilc_gain", "ilc_prior", "pibb_covariance_rate", "pibb_min_std",
+              "ilc_speed_scales", "ilc_steps_per_scale")
 
 
 def _is_real(value: object) -> bool:

@@ -189,8 +189,8 @@ class Task:
 
     @functools.cached_property
     def arms(self) -> tuple[SimConfig, ...]:
-        """The ensemble (``[uncertainty]``'s M arms, drawn with its seed); () without one."""
-        return () if self.uncertainty is None else self.uncertainty.draw(self.sim)
+        """The ensemble (``[uncertainty]``'s M arms drawn with its seed, then its corners if they join); () without one."""
+        return () if self.uncertainty is None else self.uncertainty.ensemble(self.sim)
 
     def on_arm(self, sim: SimConfig) -> Task:
         """This task on one arm: ``sim`` instead of the nominal, no uncertainty (a roll-out's task)."""
@@ -368,6 +368,12 @@ def _numbers(value: Any, name: str, n: int) -> tuple[float, ...]:
     return tuple(_number(v, f"{name}[{i}]") for i, v in enumerate(value))
 
 
+def _scales(value: Any, name: str) -> tuple[float, ...]:
+    if not isinstance(value, list) or len(value) > 16:
+        _fail(f"{name} is {value!r}, expected a list of at most 16 fractions (e.g. [1.0, 0.6, 0.4])")
+    return tuple(_number(v, f"{name}[{i}]") for i, v in enumerate(value))
+
+
 def _vector3(value: Any, name: str) -> tuple[float, float, float]:
     x, y, z = _numbers(value, name, 3)
     return x, y, z
@@ -480,6 +486,8 @@ def _build(data: dict, text: str, profile_override: str | None = None) -> Task:
         "ilc_prior": _text,
         "pibb_covariance_rate": _number,
         "pibb_min_std": _number,
+        "ilc_speed_scales": _scales,
+        "ilc_steps_per_scale": _integer,
     }
     learner = _typed_section(data, "learner", LearnerParams, learner_conv)
 

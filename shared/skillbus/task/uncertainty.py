@@ -14,6 +14,7 @@ exact IEEE arithmetic everywhere).
     objective = "cvar"                  # "mean", "cvar" (mean of the worst alpha share) or "worst"
     alpha = 0.25                        # cvar's share of the arms
     correction = "minimax"              # ILC's target over the arms: "mean" or "minimax"
+    corners = true                      # the corners of the ranges join the M arms (at most 64)
     servo_lag = [-3.0, 3.0]             # ms added to the profile's servoj lag
     command_delay_cycles = [1, 2]       # an integer range
     payload_mass = [0.0, 2.0]           # kg
@@ -71,7 +72,7 @@ _BOUNDS = {
     "servo_bandwidth": (1e-3, math.inf),
 }
 MAX_ARMS = 64
-_KEYS = frozenset({"arms", "seed", "objective", "alpha", "correction", *PARAMETERS})
+_KEYS = frozenset({"arms", "seed", "objective", "alpha", "correction", "corners", *PARAMETERS})
 
 
 @dataclass(frozen=True)
@@ -92,6 +93,10 @@ class Uncertainty:
         One of CORRECTIONS.
     ranges : tuple of (name, low, high)
         The uncertain parameters, in PARAMETERS order.
+    corners : bool
+        The ensemble is the M drawn arms followed by the corners of the ranges (every
+        low/high combination of the parameters whose range is not a point): a worst-case
+        objective then sees the extremes, which a few random arms rarely reach.
     """
 
     arms: int = 8
@@ -100,15 +105,30 @@ class Uncertainty:
     alpha: float = 0.25
     correction: str = "mean"
     ranges: tuple[tuple[str, float, float], ...] = ()
+    corners: bool = False
+
+    @property
+    def n_corners(self) -> int:
+        """How many corners the ranges have (the ensemble holds them when ``corners``)."""
+        return 2 ** sum(hi > lo for _, lo, hi in self.ranges)
+
+    @property
+    def size(self) -> int:
+        """The ensemble's number of arms: M, plus the corners when they join it."""
+        return self.arms + (self.n_corners if self.corners else 0)
 
     @property
     def worst_share(self) -> int:
-        """How many of the M arms the objective averages: all, ceil(alpha M), or one."""
+        """How many of the ensemble's arms the objective averages: all, ceil(alpha n), or one."""
         if self.objective == "mean":
-            return self.arms
+            return self.size
         if self.objective == "worst":
             return 1
-        return max(1, math.ceil(self.alpha * self.arms - 1e-12))
+        return max(1, math.ceil(self.alpha * self.size - 1e-12))
+
+    def ensemble(self, nominal: SimConfig) -> tuple[SimConfig, ...]:
+        """The arms a candidate is rolled out on: the M drawn, then the corners if they join."""
+        return self.draw(nominal) + (self.corners_of(nominal) if self.corners else ())
 
     def to_dict(self) -> dict[str, Any]:
         """The table as plain data (the task digest covers it)."""
@@ -116,6 +136,8 @@ class Uncertainty:
                                "correction": self.correction}
         if self.objective == "cvar":
             out["alpha"] = self.alpha
+        if self.corners:  # only when set: a table without it keeps its digest
+            out["corners"] = True
         for name, lo, hi in self.ranges:
             out[name] = [int(lo), int(hi)] if name in _INTEGER else [lo, hi]
         return out
@@ -139,7 +161,7 @@ class Uncertainty:
             out.append(arm(nominal, values))
         return tuple(out)
 
-    def corners(self, nominal: SimConfig, limit: int = 64) -> tuple[SimConfig, ...]:
+    def corners_of(self, nominal: SimConfig, limit: int = 64) -> tuple[SimConfig, ...]:
         """The arms at the corners of the ranges (every low/high combination), at most
         ``limit`` of them (the first parameters' corners when there are more)."""
         wide = [(name, lo, hi) for name, lo, hi in self.ranges if hi > lo]
@@ -154,7 +176,8 @@ class Uncertainty:
         """Lines for `skillbus check`: the objective, then each range beside the nominal value."""
         share = {"mean": "the mean over all arms", "worst": "the worst arm",
                  "cvar": f"the mean of the worst {self.worst_share} (alpha {self.alpha:g})"}[self.objective]
-        lines = [f"ensemble: {self.arms} arms drawn with seed {self.seed}; cost: {share}; "
+        corners = f" and the {self.n_corners} corners" if self.corners else ""
+        lines = [f"ensemble: {self.arms} arms drawn with seed {self.seed}{corners}; cost: {share}; "
                  f"ILC corrects for the {self.correction} error"]
         drawn = self.draw(nominal)
         for name, lo, hi in self.ranges:
@@ -267,7 +290,13 @@ def parse_uncertainty(table: Any, nominal: SimConfig) -> Uncertainty:
     ranges = tuple((name, *_range(table[name], name)) for name in PARAMETERS if name in table)
     if not ranges:
         raise ValueError(f"uncertainty declares no parameter, expected at least one of: {', '.join(PARAMETERS)}")
-    result = Uncertainty(arms, seed, objective, float(alpha), correction, ranges)
+    corners = table.get("corners", False)
+    if not isinstance(corners, bool):
+        raise ValueError(f"uncertainty.corners is {corners!r}, expected true or false")
+    result = Uncertainty(arms, seed, objective, float(alpha), correction, ranges, corners)
+    if result.size > MAX_ARMS:
+        raise ValueError(f"uncertainty: {arms} arms and {result.n_corners} corners make {result.size} arms, more "
+                         f"than {MAX_ARMS}; expected fewer arms or fewer uncertain parameters")
     # Every arm the ranges can give must be one the profile accepts (a lag that would need
     # a negative filter, a bandwidth over the physics rate / 10, ...): the corners bound them.
     lows = {name: lo for name, lo, _ in ranges}
