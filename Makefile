@@ -28,10 +28,13 @@ install: $(STAMP)
 
 # On the realistic UR5 CB3 profile (servoj lag, payload, friction, protective stops): the
 # one-shot conditioning misses the via-point; ILC, learning from what the arm executed,
-# closes the gap in a few roll-outs. The summary at the end shows both.
+# closes the gap in a few roll-outs. Then ILC over an ensemble of arms (servo lag +-3 ms,
+# payload 0.5-1.5 kg), and every skill on held-out arms: the nominal skill misses the
+# tolerance there, the ensemble's holds. The summary at the end shows them all.
 demo: $(STAMP)
 	$(BIN)/skillbus check tasks/paper_5_1.toml --profile ur5-cb3
 	SKILLBUS_SIMULATE_DEMOS=1 SKILLBUS_ALGORITHMS="conditioning ilc bayes-pi2" \
+	  SKILLBUS_ROBUST=tasks/paper_5_1_robust.toml \
 	  deploy/local/up.sh tasks/paper_5_1.toml --profile ur5-cb3 --seed 0 --updates 20
 
 # Two test processes (pytest-xdist), each taking whole files (module fixtures, the fixed

@@ -15,6 +15,11 @@
 #   SKILLBUS_ALGORITHMS  several learners one after the other, e.g. "conditioning ilc"
 #                       (what `make demo` does): each writes <run>/<algorithm>, and a
 #                       summary of all of them ends the output
+#   SKILLBUS_ROBUST     with SKILLBUS_ALGORITHMS: a task with an [uncertainty] table (e.g.
+#                       tasks/paper_5_1_robust.toml), learned with ILC over its ensemble as
+#                       <run>/ilc-robust; then every run's skill is rolled out on held-out arms
+#                       of that table (skillbus transfer) and the summary shows their worst error
+#   SKILLBUS_TRANSFER_ARMS  held-out arms drawn for that (default 20, besides the corners)
 #
 # The services' logs go into the run folder (router.log, recorder.log, workers.log); the learner's
 # progress shows here. The router and the recorder are waited for through their ready files
@@ -88,6 +93,16 @@ else
       --algorithm "$algorithm" "$@"
     outs+=("$run/$algorithm")
   done
+  if [ -n "${SKILLBUS_ROBUST:-}" ]; then
+    echo "learner: $SKILLBUS_ROBUST --algorithm ilc (over its ensemble of arms) -> $run/ilc-robust"
+    "$skillbus" learn "$SKILLBUS_ROBUST" --distributed --demos recorder --connect "$endpoint" \
+      --out "$run/ilc-robust" --algorithm ilc "$@"
+    outs+=("$run/ilc-robust")
+    for out in "${outs[@]}"; do
+      echo "transfer: $out on ${SKILLBUS_TRANSFER_ARMS:-20} held-out arms and the corners of $SKILLBUS_ROBUST"
+      "$skillbus" transfer "$out" --arms-from "$SKILLBUS_ROBUST" --arms "${SKILLBUS_TRANSFER_ARMS:-20}" > /dev/null
+    done
+  fi
   echo
   "$skillbus" summary "${outs[@]}"
   echo "runs in $run (open one with: $skillbus view $run/<algorithm>)"

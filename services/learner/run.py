@@ -332,6 +332,9 @@ def run(cfg: LearnConfig) -> Path:
                 "versions": _versions(),
                 "floating_point": _float_env(),
                 "demos": cfg.demos,
+                # The arms every candidate is rolled out on (skillbus.task.uncertainty), when the task has them.
+                **({"ensemble": {**task.uncertainty.to_dict(), "size": task.uncertainty.size}}
+                   if task.uncertainty is not None else {}),
             },
         )
     failed = False

@@ -35,7 +35,7 @@ from skillbus.bus.rollout_messages import EXECUTION_FIELDS, ArmResult
 from skillbus.bus.schema import MessageError
 from skillbus.bus.wire import decode, encode
 from skillbus.robot.profiles import ProtectiveStop
-from skillbus.task.spec import load_task, parse_task
+from skillbus.task.spec import TaskError, load_task, parse_task
 
 ROOT = Path(__file__).resolve().parents[2]
 DOC = ROOT / "docs" / "protocol.md"
@@ -331,6 +331,9 @@ def convert(value, kind: str, name: str):
     if kind == "float":
         assert isinstance(value, (int, float)) and not isinstance(value, bool), name
         return float(value)
+    if kind == "float[]":
+        assert isinstance(value, list), name
+        return [convert(v, "float", name) for v in value]
     m = re.fullmatch(r"float\[(\d+)\]", kind)
     if m:
         assert isinstance(value, list) and len(value) == int(m.group(1)), name
@@ -388,6 +391,21 @@ def canonical_object(text: str, profile: str | None) -> dict:
             value = convert(learner[key], kind, f"learner.{key}")
             if value != convert(default, kind, key):
                 obj["learner"][key] = value
+    if "uncertainty" in data:  # step 7a
+        table = data["uncertainty"]
+        known = set(LAYOUT["uncertainty"]) | {"correction", "alpha", "corners"}
+        u = fill({k: v for k, v in table.items() if k in known - {"correction", "alpha", "corners"}},
+                 LAYOUT["uncertainty"], "uncertainty")
+        u["correction"] = table.get("correction", "mean" if u["objective"] == "mean" else "minimax")
+        if u["objective"] == "cvar":
+            u["alpha"] = convert(table.get("alpha", 0.25), "float", "uncertainty.alpha")
+        if table.get("corners") is True:
+            u["corners"] = True
+        for key, value in table.items():
+            if key not in known:
+                kind = "int" if key == "command_delay_cycles" else "float"
+                u[key] = [convert(v, kind, f"uncertainty.{key}") for v in value]
+        obj["uncertainty"] = u
     return obj
 
 
@@ -468,6 +486,10 @@ def test_paper_5_1_digest_follows_the_recipe():
 @pytest.mark.parametrize("profile", PROFILES, ids=str)
 @pytest.mark.parametrize("path", TASKS, ids=lambda p: p.stem)
 def test_recipe_gives_the_library_digest_of_every_shipped_task(path: Path, profile: str | None):
+    if profile == "ideal" and "[uncertainty]" in path.read_text():  # step 1: invalid, so no digest
+        with pytest.raises(TaskError, match="uncertainty applies to the UR profiles"):
+            load_task(path, profile=profile)
+        return
     assert recipe_digest(path.read_text(), profile) == load_task(path, profile=profile).digest()
 
 
@@ -501,6 +523,11 @@ VARIANTS = {
     'ilc_prior = "min-acceleration"\npibb_covariance_rate = 0.1\npibb_min_std = 1e-4\n',
     "later_learner_keys_changed": BASE + 'exploration = "promp"\ntolerance = 0.01\nilc_gain = 0.5\n'
     'ilc_prior = "promp"\npibb_covariance_rate = 0.2\npibb_min_std = 0\n',
+    # ILC's passage speeds (a float[] list, integers for floats) and an [uncertainty] table (step 7a).
+    "passage_and_uncertainty": edit(BASE, "[sim]\ncontrol_rate = 125.0\nphysics_substeps = 4\nposition_gain = 0.5\n"
+                                    "velocity_gain = 1.0\n", '[sim]\nprofile = "ur5-cb3"\n')
+    + "ilc_speed_scales = [1, 0.5]\n\n[uncertainty]\narms = 3\nobjective = \"cvar\"\ncorners = true\n"
+    "servo_lag = [-2, 3]\ncommand_delay_cycles = [1, 2]\npayload_mass = [0.5, 1.5]\n",
     # A UR profile in the file, integers for floats, infinite limits.
     "ur5e_in_the_file": edit(BASE, "[sim]\ncontrol_rate = 125.0\nphysics_substeps = 4\nposition_gain = 0.5\n"
                              "velocity_gain = 1.0\n",
@@ -536,6 +563,10 @@ VARIANTS = {
 @pytest.mark.parametrize("name", sorted(VARIANTS))
 def test_recipe_gives_the_library_digest_of_variants(name: str, profile: str | None):
     text = VARIANTS[name]
+    if profile == "ideal" and "[uncertainty]" in text:  # step 1: invalid, so no digest
+        with pytest.raises(TaskError):
+            parse_task(text, profile=profile)
+        return
     assert recipe_digest(text, profile) == parse_task(text, profile=profile).digest()
 
 

@@ -78,7 +78,12 @@ def transfer(run: str | Path, arms: int = 50, seed: int | None = None, corners: 
     policies = {"final": result["weights"], "imitation": result["initial_weights"]}
     if "best_weights" in result:
         policies["best"] = result["best_weights"]
-    rolled = {name: [rollout(task.on_arm(a), w) for a in held] for name, w in policies.items()}
+    # Arm by arm, every policy on it: each arm's simulator is loaded once (a cache holds 16).
+    rolled: dict[str, list] = {name: [] for name in policies}
+    for a in held:
+        arm_task = task.on_arm(a)
+        for name, w in policies.items():
+            rolled[name].append(rollout(arm_task, w))
     reference = [r.cost.parts["smoothness"] for r in rolled["imitation"]]
     reports = [_report(name, task, [r.cost.max_via_point_error for r in rs], [r.stop is not None for r in rs],
                        [r.cost.parts["smoothness"] for r in rs], reference).to_dict() for name, rs in rolled.items()]
