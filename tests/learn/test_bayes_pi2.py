@@ -309,3 +309,26 @@ def test_relative_change():
     assert relative_change(-4.0, -3.0) == 0.25
     assert relative_change(0.0, 0.0) == 0.0
     assert relative_change(0.0, 1.0) == float("inf")
+
+
+def test_bayes_with_the_executed_error_aims_past_the_via_point_by_what_the_arm_missed(promp):
+    commanded = learner(BayesPI2, promp, VIA_5_1)
+    executed = learner(BayesPI2, promp, VIA_5_1, bayes_target="executed")
+    # Before any batch the arm is taken to execute its command: the two estimates are equal.
+    assert np.array_equal(executed.bayesian_estimate(), commanded.bayesian_estimate())
+    # A batch on an arm that falls 2 mrad short of its command on joint 0, whatever the command.
+    batch = executed.ask()
+    H = promp.observation_matrix([1.5])
+    desired = np.asarray(VIA_5_1[0].q)
+    errors = ((batch @ H) - desired)[:, None, :]
+    errors[:, 0, 0] -= 2e-3
+    executed.tell(np.ones((batch.shape[0], len(time_grid()))), errors)
+    np.testing.assert_allclose(executed.executed_offset[0], [-2e-3, 0, 0, 0, 0, 0], rtol=0, atol=1e-12)
+    aimed = (H.T @ executed.bayesian_estimate()) - desired  # the conditioned policy's command at the via-point
+    assert aimed[0] == pytest.approx(2e-3, abs=1e-5) and np.abs(aimed[1:]).max() < 1e-5
+    # It is kept in the checkpoint: a restored learner aims the same.
+    again = learner(BayesPI2, promp, VIA_5_1, bayes_target="executed")
+    again.restore(executed.state())
+    assert np.array_equal(again.bayesian_estimate(), executed.bayesian_estimate())
+    with pytest.raises(ValueError, match="bayes_target is 'measured'"):
+        LearnerParams(bayes_target="measured")

@@ -17,6 +17,7 @@ from skillbus.errors import UsageError
 from skillbus.learn.exploration import exploration_factor
 from skillbus.learn.pi2 import pi2_update
 from skillbus.primitives.promp import ProMP, ViaPoint, condition_gaussian
+from skillbus.task.costs import via_point_steps
 from skillbus.task.params import LearnerParams
 
 __all__ = ["PI2", "BayesPI2", "heuristic_window"]
@@ -116,6 +117,9 @@ class PI2:
         """Perturbations eps_k of Eq. 14, shape (K, n_weights)."""
         return self._gaussian()
 
+    def _told(self, probabilities: np.ndarray, via_point_errors: np.ndarray | None) -> None:
+        """What a subclass keeps of a batch beyond the update (Bayesian-PI2's executed error)."""
+
     def ask(self) -> np.ndarray:
         """Weights of the K roll-outs of this update, shape (K, n_weights)."""
         if self._eps is not None:
@@ -140,7 +144,7 @@ class PI2:
         base, eps = self._base, self._eps  # set together by ask()
         if base is None or eps is None:
             raise RuntimeError("tell() called without a pending ask()")
-        new, _ = pi2_update(
+        new, probabilities = pi2_update(
             base,
             eps,
             per_step_costs,
@@ -148,6 +152,7 @@ class PI2:
             h=self.params.h,
             control_weight=self.params.control_weight,
         )
+        self._told(probabilities, via_point_errors)
         self.weights = new
         self._eps = None
         self._base = None
@@ -175,11 +180,56 @@ class BayesPI2(PI2):
         super().__init__(promp, via_points, t, params, rng)
         self.window = heuristic_window(promp, [v.time for v in self.via_points], params.window_half_width)
         self.last_target: np.ndarray | None = None
+        t = np.asarray(t, dtype=float)
+        self._steps = via_point_steps([v.time for v in self.via_points], 1.0 / float(t[1] - t[0]), len(t))
+        #: What the arm executed at the via-points minus what was commanded there, estimated
+        #: from the last batch (``bayes_target = "executed"``), shape (n_via_points, n_joints);
+        #: zeros before any: the arm is taken to execute what it is commanded.
+        self.executed_offset = np.zeros((len(self.via_points), promp.n_joints))
+        self._H = promp.observation_matrix([v.time for v in self.via_points])
 
     def bayesian_estimate(self) -> np.ndarray:
-        """w+ of Algorithm 2, line 4, shape (n_weights,)."""
-        target, _ = condition_gaussian(self.weights, self.promp.cov, self.promp, self.via_points)
+        """w+ of Algorithm 2, line 4, shape (n_weights,).
+
+        ``bayes_target = "commanded"`` (the default): Eq. 15 on the current weights with the
+        via-points as the observation, innovation y* - H^T w. ``"executed"``: the innovation
+        is the via-point minus where the arm would be (the paper's "current position y_t"),
+        y* - (H^T w + d), d the arm's offset from its command at the via-point
+        (:attr:`executed_offset`): the batch's executed-minus-commanded positions, each
+        roll-out weighted by its PI2 probability at the via-point's step. The conditioning
+        then aims past the target by what the arm falls short of its command.
+        """
+        via_points = self.via_points
+        if self.params.bayes_target == "executed":
+            aim = np.array([v.q for v in via_points]) - self.executed_offset
+            via_points = tuple(ViaPoint(time=v.time, q=aim[i], std=v.std) for i, v in enumerate(via_points))
+        target, _ = condition_gaussian(self.weights, self.promp.cov, self.promp, via_points)
         return target
+
+    def _told(self, probabilities: np.ndarray, via_point_errors: np.ndarray | None) -> None:
+        if self.params.bayes_target != "executed":
+            return
+        if via_point_errors is None:
+            raise ValueError("bayes-pi2 with bayes_target = \"executed\" needs the executed via-point errors, got None")
+        errors = np.asarray(via_point_errors, dtype=float)  # executed - desired, (K, n_via_points, n_joints)
+        desired = np.array([v.q for v in self.via_points])
+        assert self._base is not None and self._eps is not None  # set by ask(), cleared after tell()
+        thetas = self._base[None, :] + self._eps  # the batch's weights
+        commanded = (thetas @ self._H).reshape(errors.shape)
+        offsets = desired[None] + errors - commanded
+        p = np.asarray(probabilities, dtype=float)[:, self._steps]  # (K, n_via_points)
+        self.executed_offset = np.einsum("kv,kvj->vj", p / p.sum(axis=0, keepdims=True), offsets)
+
+    def state(self) -> dict:
+        state = super().state()
+        if self.params.bayes_target == "executed":
+            state["executed_offset"] = self.executed_offset.tolist()
+        return state
+
+    def restore(self, state: dict) -> None:
+        super().restore(state)
+        if self.params.bayes_target == "executed":
+            self.executed_offset = np.array(state["executed_offset"], dtype=float)
 
     def _exploration(self) -> np.ndarray:
         target = self.bayesian_estimate()

@@ -7,11 +7,14 @@ from dataclasses import asdict, dataclass, fields
 
 import numpy as np
 
-__all__ = ["ALGORITHMS", "EXPLORATIONS", "ILC_PRIORS", "LearnerParams"]
+__all__ = ["ALGORITHMS", "BAYES_TARGETS", "EXPLORATIONS", "ILC_PRIORS", "LearnerParams"]
 
 ALGORITHMS = ("bayes-pi2", "pi2", "conditioning", "ilc", "cma-es", "pibb")
 #: Priors ILC conditions from (``learner.ilc_prior``).
 ILC_PRIORS = ("min-acceleration", "promp")
+
+#: What Bayesian-PI2's conditioning compares the via-points with (``learner.bayes_target``).
+BAYES_TARGETS = ("commanded", "executed")
 
 #: Shapes of the exploration noise (``learner.exploration``).
 EXPLORATIONS = ("isotropic", "promp")
@@ -94,6 +97,11 @@ class LearnerParams:
         meets ``tolerance``, else the scale of lowest cost (see :class:`~skillbus.learn.ilc.ILC`).
     ilc_steps_per_scale : int
         ILC with scales: updates spent at a scale that misses the tolerance before the next.
+    bayes_target : {"commanded", "executed"}
+        Bayesian-PI2: what the conditioning of Algorithm 2, line 4 compares the via-points
+        with: the current policy's commanded position (the default, as Eq. 15 reads), or
+        what the arm executed (the paper's "current position y_t"; see
+        :meth:`~skillbus.learn.pi2_learners.BayesPI2.bayesian_estimate`).
     """
 
     n_rollouts: int = 10
@@ -113,6 +121,7 @@ class LearnerParams:
     pibb_min_std: float = 1e-4
     ilc_speed_scales: tuple[float, ...] = ()
     ilc_steps_per_scale: int = 3
+    bayes_target: str = "commanded"
 
     def __post_init__(self) -> None:
         if not (isinstance(self.n_rollouts, int) and self.n_rollouts >= 2):
@@ -164,6 +173,9 @@ class LearnerParams:
         if not (isinstance(self.ilc_steps_per_scale, int) and 1 <= self.ilc_steps_per_scale <= 100):
             raise ValueError(f"learner.ilc_steps_per_scale is {self.ilc_steps_per_scale!r}, expected 1 to 100")
 
+        if self.bayes_target not in BAYES_TARGETS:
+            raise ValueError(f"learner.bayes_target is {self.bayes_target!r}, expected one of: {', '.join(BAYES_TARGETS)}")
+
     @classmethod
     def field_names(cls) -> tuple[str, ...]:
         return tuple(f.name for f in fields(cls))
@@ -181,7 +193,7 @@ class LearnerParams:
 
 #: Fields added after v0.1: at their defaults a task reads as v0.1 wrote it.
 _AFTER_V01 = ("exploration", "tolerance", "ilc_gain", "ilc_prior", "pibb_covariance_rate", "pibb_min_std",
-              "ilc_speed_scales", "ilc_steps_per_scale")
+              "ilc_speed_scales", "ilc_steps_per_scale", "bayes_target")
 
 
 def _is_real(value: object) -> bool:

@@ -488,6 +488,7 @@ def _build(data: dict, text: str, profile_override: str | None = None) -> Task:
         "pibb_min_std": _number,
         "ilc_speed_scales": _scales,
         "ilc_steps_per_scale": _integer,
+        "bayes_target": _text,
     }
     learner = _typed_section(data, "learner", LearnerParams, learner_conv)
 
