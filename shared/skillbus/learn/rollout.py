@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import functools
 import hashlib
+import os
 from collections import OrderedDict
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -32,9 +33,11 @@ __all__ = ["RolloutResult", "Solver", "rollout", "commanded_trajectory", "simula
            "arms_fingerprint", "check_finite"]
 
 _SIMULATORS: OrderedDict[SimConfig, UR5Sim] = OrderedDict()
-#: Simulators a process keeps (an ensemble's arms each need one); the least recently used
-#: beyond it is closed. A roll-out starts from the freshly loaded state whatever the cache.
-MAX_SIMULATORS = 16
+#: Simulators a process keeps (an ensemble's arms each need one, ~140 MB each on a UR
+#: profile); the least recently used beyond it is closed. ``SKILLBUS_SIMULATORS`` sets it
+#: (an ensemble larger than the cache reloads the URDF for each arm, ~0.3 s). A roll-out
+#: starts from the freshly loaded state whatever the cache: it changes no result.
+MAX_SIMULATORS = int(os.environ.get("SKILLBUS_SIMULATORS", "16"))
 
 
 def simulator(config: SimConfig) -> UR5Sim:
