@@ -2,6 +2,7 @@
 
     skillbus demos import rec_01.csv rec_02.csv --skill pick
     skillbus demos import session_bag --skill pick --split rest      # a ROS bag, one demo per motion
+    skillbus demos import robot_data.csv --skill pick --split rest   # an RTDE session, one demo per motion
     skillbus demos simulate --skill ur5_sweep -n 10 --seed 0
     skillbus demos record --skill pick --from robot/ur5/joint_states
     skillbus demos record --skill pick --ros2 /joint_states          # ROS 2 over rmw_zenoh
@@ -33,6 +34,7 @@ and stored like any other recording (docs/demos.md, "Live ROS 2 topics").
 from __future__ import annotations
 
 import argparse
+import json
 import logging
 import os
 import queue
@@ -42,6 +44,7 @@ import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -52,21 +55,13 @@ from skillbus.bus.schema import MessageError
 from skillbus.bus.transport import add_transport_args, open_session, subscribe_to_queue, transport_from_args
 from skillbus.bus.wire import decode
 from skillbus.demos.check import check_demo
+from skillbus.demos.cut import DEFAULT_REST_DURATION, DEFAULT_REST_SPEED, SPLITS, cut_recording, parse_range
 from skillbus.demos.formats import UNITS, simulate_demos
-from skillbus.demos.raw import DemoError, RawDemo, to_radians
+from skillbus.demos.raw import DemoError, RawDemo, clip_source, plural, to_radians
 from skillbus.demos.read import FORMATS, read_demo_file
 from skillbus.demos.ros2 import STAMPS as LIVE_STAMPS
 from skillbus.demos.ros2 import WIRES, normalize_topic, record_ros2
-from skillbus.demos.rosbag import (
-    DEFAULT_REST_DURATION,
-    DEFAULT_REST_SPEED,
-    DEFAULT_TOPIC,
-    SPLITS,
-    STAMPS,
-    is_bag,
-    parse_range,
-    read_bag_demos,
-)
+from skillbus.demos.rosbag import DEFAULT_TOPIC, STAMPS, is_bag, read_bag_demos
 from skillbus.demos.write import WRITE_FORMATS, write_demo_file
 from skillbus.robot.model import N_JOINTS
 from skillbus.task.spec import load_task
@@ -90,19 +85,24 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     bags.add_argument("--topic", default=None, help=f"the JointState topic (default {DEFAULT_TOPIC})")
     bags.add_argument("--stamps", choices=STAMPS, default=None,
                       help="time from the messages' header stamps (default) or the bag's receive times")
-    bags.add_argument("--split", choices=SPLITS, default=None,
-                      help="none: one demo per --range, or the whole bag (default); rest: one demo per motion "
+    cuts = p.add_argument_group("cutting", "one recording (a bag, or a file such as an RTDE session) into "
+                                "several demonstrations")
+    cuts.add_argument("--split", choices=SPLITS, default=None,
+                      help="none: one demo per --range, or the whole recording (default); rest: one demo per motion "
                            "between rests")
-    bags.add_argument("--range", dest="ranges", type=_bag_range, action="append", default=None, metavar="START:END",
-                      help="seconds from the first message; repeat for several demos; START: runs to the end")
-    bags.add_argument("--rest-speed", type=float, default=None, metavar="RAD_S",
+    cuts.add_argument("--range", dest="ranges", type=_bag_range, action="append", default=None, metavar="START:END",
+                      help="seconds from the first sample (a bag's first message); repeat for several demos; START: "
+                           "runs to the end")
+    cuts.add_argument("--rest-speed", type=float, default=None, metavar="RAD_S",
                       help=f"--split rest: every joint slower than this is at rest (default {DEFAULT_REST_SPEED:g} rad/s)")
-    bags.add_argument("--rest-duration", type=float, default=None, metavar="S",
+    cuts.add_argument("--rest-duration", type=float, default=None, metavar="S",
                       help=f"--split rest: a rest this long separates two demos (default {DEFAULT_REST_DURATION:g} s)")
     p.add_argument("--allow-duplicate", action="store_true",
                    help="store a demo even if the same samples are already stored (refused by default)")
     p.add_argument("--drop-partial-last-line", action="store_true",
-                   help="drop a last line cut off mid-write (a recording stopped by Ctrl-C) instead of refusing the file")
+                   help="drop a last line cut off mid-write (a recording stopped by Ctrl-C, a log cut at a 4 KiB "
+                        "boundary: too few fields, or a last number cut short, and no final newline) instead of "
+                        "refusing the file")
 
     p = sub.add_parser("simulate", help="simulated kinesthetic demonstrations on the UR5")
     p.add_argument("--skill", default=None, help="skill name (default: the task's skill)")
@@ -158,43 +158,61 @@ def _bag_range(text: str) -> tuple[float, float | None]:
         raise argparse.ArgumentTypeError(str(exc)) from None
 
 
-def _read_import(args: argparse.Namespace) -> list[RawDemo]:
-    """The files of `demos import` read and checked, each ROS bag cut into its demonstrations.
+def _source(path: Path) -> str:
+    """A demo file's source: its path relative to where the import runs, or its absolute path if it is elsewhere.
 
-    Bag options with no bag among the files, or one --range for several bags, are refused
-    rather than ignored: either is a mistake that would store other demos than meant.
+    Two ``robot_data.csv`` (record.py's default name) from two folders stay apart.
+    """
+    absolute = os.path.abspath(path)
+    relative = os.path.relpath(absolute)
+    inside = relative != os.pardir and not relative.startswith(os.pardir + os.sep)
+    return clip_source(relative if inside else absolute)
+
+
+def _read_import(args: argparse.Namespace) -> list[RawDemo]:
+    """The files of `demos import` read and checked, each ROS bag cut into its demonstrations, and each
+    demo file too when --split or --range is given (skillbus.demos.cut, as bags are cut).
+
+    Bag options with no bag among the files, or one --range for several recordings, are
+    refused rather than ignored: either is a mistake that would store other demos than meant.
     """
     bags = [path for path in args.files if args.fmt == "auto" and is_bag(path)]
     given = [f"--{name.replace('_', '-').replace('ranges', 'range')}"
              for name in ("topic", "stamps", "split", "ranges", "rest_speed", "rest_duration")
              if getattr(args, name) is not None]
-    if given and not bags:
-        raise DemoError(f"{', '.join(given)}: for ROS bags, and none of the files is one (a rosbag2 directory, "
+    bag_only = [o for o in given if o in ("--topic", "--stamps")]
+    if bag_only and not bags:
+        raise DemoError(f"{', '.join(bag_only)}: for ROS bags, and none of the files is one (a rosbag2 directory, "
                         ".db3, .mcap or .bag)")
-    if args.ranges and len(bags) > 1:
-        raise DemoError(f"--range cuts one bag, and {len(bags)} are given; import them one at a time")
+    if args.ranges and len(args.files) > 1:
+        raise DemoError(f"--range cuts one recording, and {len(args.files)} are given; import them one at a time")
     rest_given = [o for o in ("--rest-speed", "--rest-duration") if o in given]
     if rest_given and args.split != "rest":
         raise DemoError(f"{' and '.join(rest_given)} need{'s' if len(rest_given) == 1 else ''} --split rest")
+    cut: dict[str, Any] = {"split": args.split or "none", "ranges": args.ranges or (),
+           "rest_speed": DEFAULT_REST_SPEED if args.rest_speed is None else args.rest_speed,
+           "rest_duration": DEFAULT_REST_DURATION if args.rest_duration is None else args.rest_duration}
     raws: list[RawDemo] = []
     for path in args.files:
         if path not in bags:
             raw = read_demo_file(path, units=args.units, fmt=args.fmt,
-                                 drop_partial_last_line=args.drop_partial_last_line)
-            check_demo(raw)
-            raws.append(raw)
-            continue
-        pieces = read_bag_demos(
-            path, topic=args.topic or DEFAULT_TOPIC, stamps=args.stamps or "header", split=args.split or "none",
-            ranges=args.ranges or (),
-            rest_speed=DEFAULT_REST_SPEED if args.rest_speed is None else args.rest_speed,
-            rest_duration=DEFAULT_REST_DURATION if args.rest_duration is None else args.rest_duration,
-        )
-        print(f"bag {path}: {len(pieces)} demonstration(s) on {pieces[0].meta['topic']}, "
-              f"{pieces[0].meta['stamps']} stamps, s from the first message: "
-              + ", ".join(f"{r.meta['from_s']:.3f}-{r.meta['to_s']:.3f}" for r in pieces), flush=True)
+                                 drop_partial_last_line=args.drop_partial_last_line, source=_source(path))
+            if cut["split"] == "none" and not cut["ranges"]:
+                pieces = [raw]
+            else:
+                check_demo(raw)  # whole first: its errors name file lines, then each piece is checked
+                pieces = cut_recording(raw, **cut)
+                print(f"{raw.source}: {plural(len(pieces), 'demonstration')}, s from the first sample: "
+                      + ", ".join(f"{r.meta['from_s']:.3f}-{r.meta['to_s']:.3f}" for r in pieces), flush=True)
+        else:
+            pieces = read_bag_demos(path, topic=args.topic or DEFAULT_TOPIC, stamps=args.stamps or "header", **cut)
+            print(f"bag {path}: {len(pieces)} demonstration(s) on {pieces[0].meta['topic']}, "
+                  f"{pieces[0].meta['stamps']} stamps, s from the first message: "
+                  + ", ".join(f"{r.meta['from_s']:.3f}-{r.meta['to_s']:.3f}" for r in pieces), flush=True)
         for raw in pieces:
-            check_demo(raw)
+            demo = check_demo(raw).demo
+            print(f"{raw.source}: {plural(raw.n_samples, 'sample')} over {demo.duration:.3f} s, measured at "
+                  f"{demo.meta['rate_hz']:.4g} Hz", flush=True)
         raws.extend(pieces)
     return raws
 
@@ -365,8 +383,18 @@ def _list(args: argparse.Namespace) -> None:
         else:
             print(f"{len(reply.skills)} skill(s): " + ", ".join(f"{k} ({v})" for k, v in reply.skills.items()))
         for d in reply.demos:  # listed without samples: n_samples and duration say how long each is
-            print(f"  {d.id:5d}  {d.skill:16s} {d.fmt:10s} {d.n_samples:7d} samples {d.duration:7.3f} s"
+            print(f"  {d.id:5d}  {d.skill:16s} {d.fmt:10s} {d.n_samples:7d} {'sample ' if d.n_samples == 1 else 'samples'}"
+                  f" {d.duration:7.3f} s {_rate(d.meta_json):>9s}"
                   f"  {d.source}  {d.created[:19]}" + (f"  ({len(d.warnings)} warning(s))" if d.warnings else ""))
+
+
+def _rate(meta_json: str) -> str:
+    """The measured rate the recorder stored with a demo ("125 Hz"), "" for a demo stored without one."""
+    try:
+        rate = json.loads(meta_json).get("rate_hz")
+    except (ValueError, RecursionError, AttributeError):
+        return ""
+    return f"{rate:.4g} Hz" if type(rate) in (int, float) else ""
 
 
 def _show(args: argparse.Namespace) -> None:
@@ -375,7 +403,9 @@ def _show(args: argparse.Namespace) -> None:
         raw = raw_from_item(item)
         q = to_radians(raw)
         print(f"demo {item.id} of skill {item.skill}: {raw.fmt} from {raw.source}, stored {item.created}")
-        print(f"  {raw.t.shape[0]} samples over {raw.t[-1] - raw.t[0]:.3f} s, units {raw.units}")
+        rate = _rate(item.meta_json)
+        print(f"  {plural(raw.t.shape[0], 'sample')} over {raw.t[-1] - raw.t[0]:.3f} s, units {raw.units}"
+              + (f", measured at {rate}" if rate else ""))
         print(f"  start (rad) {np.array2string(q[0], precision=3)}")
         print(f"  goal  (rad) {np.array2string(q[-1], precision=3)}")
         for w in item.warnings:

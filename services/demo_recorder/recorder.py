@@ -18,7 +18,7 @@ import logging
 import queue
 import signal
 import threading
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import zenoh
@@ -70,6 +70,10 @@ def config_from_args(args: argparse.Namespace) -> RecorderConfig:
                           ready_file=args.ready_file)
 
 
+#: check_demo's measurements stored in each demo's meta.
+MEASURED = ("rate_hz", "n_lost")
+
+
 class _Recorder:
     def __init__(self, store: DemoStore) -> None:
         self.store = store
@@ -85,6 +89,8 @@ class _Recorder:
             raw = raw_from_item(item)
             checked = check_demo(raw)  # DemoError: the whole upload is refused
             warn = list(checked.warnings) + compare_to_skill(checked.demo, others)
+            # What was measured is stored with it: the rate (from the median step) and the lost samples.
+            raw = replace(raw, meta={**raw.meta, **{k: checked.demo.meta[k] for k in MEASURED}})
             raws.append(raw)
             warnings.append(warn)
             others.append(checked.demo)

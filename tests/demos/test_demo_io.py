@@ -373,7 +373,7 @@ def test_export_json_keeps_provenance_not_reader_bookkeeping(tmp_path):
 
 
 # ================================================== repaired: repeats and gaps
-def test_repeated_time_stamps_are_dropped_keeping_the_first(tmp_path):
+def test_repeated_time_stamps_are_stored_and_skipped_for_learning(tmp_path):
     t, q = trajectory()
     lines = rtde_lines(t, q, ",", fixed6=False)
     # the controller repeated samples 50 and 200 (rows are lines i + 2), the repeat with other joint values
@@ -390,14 +390,14 @@ def test_repeated_time_stamps_are_dropped_keeping_the_first(tmp_path):
     assert np.all(np.diff(checked.demo.t) > 0)
     (warning,) = checked.warnings
     assert "demo 'pick_rep.csv' has 2 repeated time stamps, the first at line 53" in warning
-    assert "as at line 52" in warning and "keeping the first" in warning
+    assert "as at line 52" in warning and "learning uses the first sample of each time" in warning
     # Told apart: line 204 is the same sample twice, line 53 a new sample under a stale stamp.
     assert "1 with the same joint values" in warning
     assert "1 with other joint values (stale time stamps" in warning and "the first at line 53)" in warning
     assert checked.demo.meta["n_repeated"] == 2
 
 
-def test_dropped_samples_are_reported_as_gaps(tmp_path):
+def test_lost_samples_are_counted_in_gaps(tmp_path):
     t, q = trajectory()
     keep = np.ones(len(t), bool)
     keep[100:105] = False  # 5 samples lost: a 48 ms step
@@ -405,10 +405,11 @@ def test_dropped_samples_are_reported_as_gaps(tmp_path):
     path = write_lines(tmp_path / "pick_gap.csv", rtde_lines(t[keep], q[keep], " ", fixed6=False))
     checked = load(path)
     (warning,) = checked.warnings
-    assert "demo 'pick_gap.csv' has 2 gaps (dropped samples?)" in warning
-    assert "median step of 8.0 ms" in warning and "the largest 48.0 ms after line 101" in warning
+    assert "demo 'pick_gap.csv' lost 8 samples in 2 gaps" in warning
+    assert "periods of 8.0 ms, the median step" in warning
+    assert "the longest 48.0 ms (5 samples lost) after line 101" in warning
     np.testing.assert_array_equal(checked.demo.t, t[keep] + T0 - (T0 + t[0]))
-    assert checked.demo.meta["n_gaps"] == 2
+    assert checked.demo.meta["n_gaps"] == 2 and checked.demo.meta["n_lost"] == 8
 
 
 def test_stream_messages_name_the_sample():
@@ -689,7 +690,8 @@ def test_a_cut_off_last_line_is_refused_with_a_hint_or_dropped_on_request(tmp_pa
         read_demo_file(path)
     checked = check_demo(read_demo_file(path, drop_partial_last_line=True))
     assert len(checked.raw.t) == len(t) - 1
-    assert any("dropped line 377, the last, cut off mid-line" in w for w in checked.warnings)
+    assert any("dropped line 377, the last: it has" in w and "fields and no final newline: cut off mid-line" in w
+               for w in checked.warnings), checked.warnings
     # A short line that is not the last stays an error.
     lines.insert(100, lines[100][:20])
     with pytest.raises(DemoError, match=r"line 101 has \d+ fields"):

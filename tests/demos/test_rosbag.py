@@ -517,9 +517,9 @@ def test_cli_refuses_bag_options_that_do_not_apply(bags, tmp_path, capsys):
     csv = tmp_path / "rec.csv"
     csv.write_text("# units: rad\ntime,q0,q1,q2,q3,q4,q5\n")
     code, _, err = import_cli(capsys, str(csv), "--skill", "pick", "--topic", "/arm/joint_states", "--split", "rest")
-    assert code == 2 and "--topic, --split: for ROS bags, and none of the files is one" in err
+    assert code == 2 and "--topic: for ROS bags, and none of the files is one" in err  # --split cuts files too
     code, _, err = import_cli(capsys, str(bags["mcap"]), str(bags["ros1"]), "--skill", "pick", "--range", "1:4")
-    assert code == 2 and "--range cuts one bag, and 2 are given; import them one at a time" in err
+    assert code == 2 and "--range cuts one recording, and 2 are given; import them one at a time" in err
     code, _, err = import_cli(capsys, str(bags["mcap"]), "--skill", "pick", "--rest-speed", "0.05")
     assert code == 2 and "--rest-speed needs --split rest" in err
     with pytest.raises(SystemExit) as exited:

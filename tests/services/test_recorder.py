@@ -52,9 +52,10 @@ RTDE_COLUMNS = (
 )
 
 
-def write_rtde(path: Path, delimiter: str = ",") -> tuple[np.ndarray, np.ndarray]:
-    t, q = smooth()
-    t = t + 1702540800.125  # RTDE time stamps are controller time, not 0
+def write_rtde(path: Path, delimiter: str = ",", t0: float = 1702540800.125,
+               motion: tuple[np.ndarray, np.ndarray] | None = None) -> tuple[np.ndarray, np.ndarray]:
+    t, q = motion or smooth()
+    t = t + t0  # RTDE time stamps are controller time, not 0
     rows = [delimiter.join(RTDE_COLUMNS)]
     for ti, qi in zip(t, q, strict=True):
         values = {"timestamp": ti, "robot_mode": 7, "safety_mode": 1, "runtime_state": 2, "speed_scaling": 1.0,
@@ -103,7 +104,9 @@ def test_every_source_end_to_end(bus, tmp_path):
     files = ["rtde_comma.csv", "rtde_space.csv", "generic_rad.csv", "generic_deg.csv", "demo.json", "demo.npz"]
     # The same motion in six files: refused as duplicates by default, nothing stored.
     done = demos_cli(services, "import", *[str(tmp_path / f) for f in files], "--skill", "pick")
-    assert done.returncode != 0 and "has the same samples as 'rtde_comma.csv' of the same import" in done.stderr
+    # Files outside where the import runs keep their absolute paths as sources.
+    assert done.returncode != 0 and f"has the same samples as '{tmp_path / 'rtde_comma.csv'}' of the same import" \
+        in done.stderr
     assert "--allow-duplicate" in done.stderr and count(db) == 0
     done = demos_cli(services, "import", *[str(tmp_path / f) for f in files], "--skill", "pick", "--allow-duplicate")
     assert done.returncode == 0, done.stderr
@@ -111,7 +114,7 @@ def test_every_source_end_to_end(bus, tmp_path):
 
     client = RecorderClient(session)
     items = client.get(skill="pick")
-    assert [i.source for i in items] == files
+    assert [i.source for i in items] == [str(tmp_path / f) for f in files]
     assert [i.fmt for i in items] == ["ur_rtde", "ur_rtde", "csv", "csv", "json", "npz"]
     # Kept exactly as recorded: RTDE controller time stamps, degrees in degrees.
     assert np.array_equal(items[0].t, t) and np.array_equal(items[0].q, q)
@@ -381,5 +384,40 @@ def test_import_warnings_name_the_file_once_and_its_lines(bus, tmp_path):
     done = demos_cli(services, "import", str(path), "--skill", "pick")
     assert done.returncode == 0, done.stderr
     (warning,) = [w for w in done.stdout.splitlines() if w.startswith("warning:")]
-    assert warning.startswith("warning: demo 'rep.csv' has 1 repeated time stamp, the first at line 101")
+    assert warning.startswith(f"warning: demo '{path}' has 1 repeated time stamp, the first at line 101")
     assert "as at line 100" in warning and warning.count("rep.csv") == 1
+
+
+@pytest.mark.processes
+def test_rtde_files_keep_their_paths_and_rates_and_split_on_import(bus, tmp_path):
+    """Two robot_data.csv (record.py's default name) from two folders stay apart; the measured
+    rate is stored and shown; an RTDE session of two motions is cut at its rests."""
+    services, db, session, _, _ = bus
+    for folder, t0 in (("monday", 100.0), ("tuesday", 200.0)):
+        (tmp_path / folder).mkdir()
+        write_rtde(tmp_path / folder / "robot_data.csv", t0=t0)
+    t, q = smooth()
+    rest = np.repeat(q[-1:], 250, axis=0)  # 2 s at the goal, then the way back
+    two = (np.arange(2 * len(t) + 250) / 125.0, np.concatenate([q, rest, q[::-1]]))
+    write_rtde(tmp_path / "session.csv", motion=two)
+    services.cli_cwd = tmp_path  # where the user runs the import
+    done = demos_cli(services, "import", "monday/robot_data.csv", "./tuesday/robot_data.csv", "--skill", "pick")
+    assert done.returncode == 0, done.stderr
+    assert "monday/robot_data.csv: 376 samples over 3.000 s, measured at 125 Hz" in done.stdout
+    split = demos_cli(services, "import", "session.csv", "--skill", "pick", "--split", "rest")
+    assert split.returncode == 0, split.stderr
+    assert "session.csv: 2 demonstrations, s from the first sample: 0.000-" in split.stdout
+    items = RecorderClient(session).get(skill="pick")
+    assert [i.source for i in items[:2]] == ["monday/robot_data.csv", "tuesday/robot_data.csv"]
+    assert [i.source.split(" ")[0] for i in items[2:]] == ["session.csv", "session.csv"]
+    assert all(json.loads(i.meta_json)["rate_hz"] == pytest.approx(125.0, rel=1e-4) for i in items)
+    assert all(json.loads(i.meta_json)["n_lost"] == 0 for i in items)
+    assert [json.loads(i.meta_json)["split"] for i in items[2:]] == ["rest", "rest"]
+    listing = demos_cli(services, "list", "--skill", "pick")
+    rows = listing.stdout.splitlines()[1:]
+    assert len(rows) == 4 and all("125 Hz" in row for row in rows), listing.stdout
+    assert "monday/robot_data.csv" in rows[0] and "tuesday/robot_data.csv" in rows[1]
+    shown = demos_cli(services, "show", str(items[0].id))
+    assert "376 samples over 3.000 s, units rad, measured at 125 Hz" in shown.stdout
+    with DemoStore(db) as store:  # the paths fit the store as it was: no migration
+        assert store.schema_version == 1

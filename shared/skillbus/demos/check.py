@@ -15,10 +15,10 @@ from dataclasses import dataclass
 import numpy as np
 
 from skillbus.demos.formats import Demonstration
-from skillbus.demos.raw import RawDemo, demo_error, to_radians
+from skillbus.demos.raw import RawDemo, demo_error, plural, to_radians
 from skillbus.robot.model import JOINT_NAMES, N_JOINTS, joint_limits
 
-__all__ = ["CheckedDemo", "DemoLimits", "check_demo"]
+__all__ = ["CheckedDemo", "DemoLimits", "check_demo", "lost_samples"]
 
 
 @dataclass(frozen=True)
@@ -28,7 +28,9 @@ class CheckedDemo:
     Attributes
     ----------
     demo : Demonstration
-        Radians, t shifted to start at 0, repeated time stamps removed (first kept).
+        Radians, t shifted to start at 0, repeated time stamps removed (first kept);
+        its meta holds fmt, units, t0, n_repeated, n_gaps, n_lost (lost samples),
+        longest_gap_s and rate_hz (from the median step).
     raw : RawDemo
         Exactly as recorded (what gets stored).
     warnings : tuple of str
@@ -55,7 +57,10 @@ class DemoLimits:
     max_samples : int
         Samples as recorded (600 000 is 20 min at 500 Hz).
     gap_factor : float
-        A time step longer than gap_factor x the median step is a gap (dropped samples).
+        A time step of at least gap_factor x the median step (the measured period) is a
+        gap; a step of about k periods lost k - 1 samples (:func:`lost_samples`). The
+        default 1.5 is half-way between one period and two, so that neither jitter nor
+        float rounding decides whether a sample was lost.
     min_rate, max_rate : float
         Sample rates (Hz, from the median step) outside this range are warned about.
     """
@@ -64,7 +69,7 @@ class DemoLimits:
     min_samples: int = 20
     min_motion: float = 0.02
     max_samples: int = 600_001
-    gap_factor: float = 3.0
+    gap_factor: float = 1.5
     min_rate: float = 100.0
     max_rate: float = 1000.0
 
@@ -108,15 +113,53 @@ def _angle(value_rad: float, raw_value: float, units: str) -> str:
     return f"{raw_value!r} rad"
 
 
+def _degrees_advice(raw: RawDemo) -> str:
+    """What to do about values that look like degrees in ``raw``, read as radians.
+
+    A file that names its units can be declared in degrees. An RTDE recording cannot be:
+    actual_q is radians by definition (ur_rtde and the RTDE client write what the
+    controller sends), so the values come from something else.
+    """
+    if raw.fmt == "ur_rtde":
+        return ("but RTDE's actual_q columns are radians by definition (neither '# units:' nor --units applies to "
+                "an RTDE recording), so look elsewhere: the arm may not be a UR5 (a UR3's wrist 3 turns without "
+                "limit), the rows may not line up with the header, or another tool converted the file and kept "
+                "RTDE's column names; a file in degrees is read as a generic CSV (columns time, q0..q5, first "
+                "line '# units: deg')")
+    return "if the file is in degrees, declare '# units: deg' or pass --units deg"
+
+
+def lost_samples(steps: np.ndarray, period: float, gap_factor: float = 1.5) -> np.ndarray:
+    """Samples lost before each step: round(step / period) - 1 for a step of at least
+    ``gap_factor`` periods, else 0.
+
+    Parameters
+    ----------
+    steps : array, shape (n,)
+        Time steps (s), > 0.
+    period : float
+        The measured sample period (s), > 0.
+
+    Returns
+    -------
+    array of int, shape (n,)
+        A step of about k periods is k - 1 lost samples: an exact 3x step (whatever its
+        float rounding) is 2, a 2x step 1.
+    """
+    ratio = np.asarray(steps, dtype=np.float64) / period
+    lost = np.floor(ratio + 0.5).astype(np.int64) - 1
+    return np.where(ratio >= gap_factor, np.maximum(lost, 1), 0)
+
+
 def check_demo(raw: RawDemo, limits: DemoLimits = DemoLimits()) -> CheckedDemo:
     """Validate a recorded demonstration and convert it for learning.
 
     Errors: no samples, too many, a NaN or inf, time going backwards, a joint outside the
     UR5 limits (skillbus.robot.sim.joint_limits, after converting degrees), too few samples,
     too short, too little motion. Warnings (repaired or noticed): repeated time stamps
-    (the repeats are dropped, the first sample of each time kept; repeats with other joint
-    values are reported as stale time stamps), gaps (steps longer than
-    ``limits.gap_factor`` x the median step), a sample rate outside
+    (stored as recorded; learning uses the first sample of each time; repeats with other
+    joint values are reported as stale time stamps), lost samples (steps of at least
+    ``limits.gap_factor`` x the median step, counted by :func:`lost_samples`), a sample rate outside
     ``limits.min_rate``-``limits.max_rate``, joint speeds that only make sense in degrees,
     a cut-off last line that was dropped. Locations are file lines for text
     files and 0-based sample indices otherwise.
@@ -141,7 +184,8 @@ def check_demo(raw: RawDemo, limits: DemoLimits = DemoLimits()) -> CheckedDemo:
         after = f" after the header (line {raw.meta['header_line']})" if "header_line" in raw.meta else ""
         raise demo_error(src, f"has no samples{after}, expected at least {limits.min_samples}")
     if n > limits.max_samples:
-        raise demo_error(src, f"has {n} samples, more than the {limits.max_samples} allowed (DemoLimits.max_samples)")
+        raise demo_error(src, f"has {plural(n, 'sample')}, more than the {limits.max_samples} allowed "
+                              "(DemoLimits.max_samples)")
 
     # 1. every value finite
     bad_t = ~np.isfinite(t)
@@ -182,8 +226,8 @@ def check_demo(raw: RawDemo, limits: DemoLimits = DemoLimits()) -> CheckedDemo:
             span = f"[{lower[j]:.4f}, {upper[j]:.4f}] rad"
         hint = ""
         if raw.units == "rad" and np.all((np.deg2rad(raw.q) >= lower) & (np.deg2rad(raw.q) <= upper)):
-            hint = ("; every value is within the limits if read as degrees: if the file is in degrees, declare "
-                    "'# units: deg' or pass --units deg")
+            hint = ("; every value is within the limits if read as degrees" + (", " if raw.fmt == "ur_rtde" else ": ")
+                    + _degrees_advice(raw))
         raise demo_error(
             src,
             f"{_at(raw, i, j)} is {_angle(float(q[i, j]), float(raw.q[i, j]), raw.units)}, outside the UR5 limits "
@@ -200,14 +244,16 @@ def check_demo(raw: RawDemo, limits: DemoLimits = DemoLimits()) -> CheckedDemo:
                                "hold; expected seconds")
     warnings = []
     if "dropped_partial_line" in raw.meta:
-        warnings.append(f"demo '{src}': dropped line {raw.meta['dropped_partial_line']}, the last, cut off mid-line")
+        why = raw.meta.get("partial_reason") or "cut off mid-line"
+        warnings.append(f"demo '{src}': dropped line {raw.meta['dropped_partial_line']}, the last: {why}")
     repeats = np.flatnonzero(np.diff(ts) == 0) + 1
     keep = np.ones(n, dtype=bool)
     keep[repeats] = False
     if repeats.size:
         # A repeat with the same joint values is a sample recorded twice; one with other
         # values is a new sample under a stale time stamp (the recorder read the clock
-        # late). Both are dropped, the first sample of each time kept; they are told apart.
+        # late). Both are stored as recorded and skipped for learning (the first sample
+        # of each time is used); they are told apart.
         stale = repeats[np.any(raw.q[repeats] != raw.q[repeats - 1], axis=1)]
         same = repeats.size - stale.size
         i = int(repeats[0])
@@ -221,7 +267,8 @@ def check_demo(raw: RawDemo, limits: DemoLimits = DemoLimits()) -> CheckedDemo:
         warnings.append(
             f"demo '{src}' has {repeats.size} repeated time stamp{'s' if repeats.size > 1 else ''}, the first at "
             f"{_where(raw, i)} (t = {float(t[i])!r} s, as at {_where(raw, i - 1)}): {' and '.join(kinds)}; "
-            f"dropped {'them' if repeats.size > 1 else 'it'}, keeping the first sample of each time"
+            f"{'they are' if repeats.size > 1 else 'it is'} stored as recorded, and learning uses the first sample "
+            "of each time"
         )
     kept = np.flatnonzero(keep)
     t_kept = ts[kept]
@@ -233,13 +280,13 @@ def check_demo(raw: RawDemo, limits: DemoLimits = DemoLimits()) -> CheckedDemo:
     if m < limits.min_samples:
         raise demo_error(
             src,
-            f"has {m} samples{' with distinct time stamps' if repeats.size else ''} over {duration:.3f} s, "
+            f"has {plural(m, 'sample')}{' with distinct time stamps' if repeats.size else ''} over {duration:.3f} s, "
             f"expected at least {limits.min_samples} (DemoLimits.min_samples)",
         )
     if duration < limits.min_duration:
         raise demo_error(
             src,
-            f"is too short: it lasts {duration:.3f} s ({m} samples), expected at least {limits.min_duration:g} s "
+            f"is too short: it lasts {duration:.3f} s ({plural(m, 'sample')}), expected at least {limits.min_duration:g} s "
             "(DemoLimits.min_duration)",
         )
     ranges = q_kept.max(axis=0) - q_kept.min(axis=0)
@@ -267,16 +314,21 @@ def check_demo(raw: RawDemo, limits: DemoLimits = DemoLimits()) -> CheckedDemo:
         if speed > 2 * math.pi and speed * math.pi / 180 <= math.pi:
             warnings.append(
                 f"demo '{src}' moves a joint at up to {speed:.3g} rad/s, beyond any UR joint (pi rad/s), but "
-                f"{speed:.3g} deg/s would be an ordinary speed: it looks like degrees; if so, declare "
-                "'# units: deg' or pass --units deg"
+                f"{speed:.3g} deg/s would be an ordinary speed: it looks like degrees"
+                + (", " if raw.fmt == "ur_rtde" else "; ") + _degrees_advice(raw)
             )
-    gaps = np.flatnonzero(steps > limits.gap_factor * median)
+    lost = lost_samples(steps, median, limits.gap_factor) if median > 0 else np.zeros(steps.size, dtype=np.int64)
+    gaps = np.flatnonzero(lost)
+    n_lost = int(lost.sum())
+    longest = 0.0
     if gaps.size:
         k = int(gaps[np.argmax(steps[gaps])])
+        longest = float(steps[k])
         warnings.append(
-            f"demo '{src}' has {gaps.size} gap{'s' if gaps.size > 1 else ''} (dropped samples?): "
-            f"step{'s' if gaps.size > 1 else ''} longer than {limits.gap_factor:g} x the median step of "
-            f"{median * 1e3:.1f} ms, the largest {steps[k] * 1e3:.1f} ms after {_where(raw, int(kept[k]))}"
+            f"demo '{src}' lost {plural(n_lost, 'sample')} in {plural(int(gaps.size), 'gap')} (steps of "
+            f"{limits.gap_factor:g} or more periods of {median * 1e3:.1f} ms, the median step; a step of k periods "
+            f"is k - 1 lost samples): the longest {longest * 1e3:.1f} ms ({plural(int(lost[k]), 'sample')} lost) "
+            f"after {_where(raw, int(kept[k]))}"
         )
 
     demo = Demonstration(
@@ -289,6 +341,8 @@ def check_demo(raw: RawDemo, limits: DemoLimits = DemoLimits()) -> CheckedDemo:
             "t0": float(t[0]),
             "n_repeated": int(repeats.size),
             "n_gaps": int(gaps.size),
+            "n_lost": n_lost,
+            "longest_gap_s": longest,
             "rate_hz": float(rate),
         },
     )

@@ -2,8 +2,10 @@
 (:class:`DemoError`): what every reader of demo files, bags and streams produces, and what
 the store keeps.
 
-Besides the type: its joint positions in radians (:func:`to_radians`), and its file line
-numbers in the compact form an upload carries (:func:`line_runs`, :func:`lines_from_runs`).
+Besides the type: its joint positions in radians (:func:`to_radians`), its file line
+numbers in the compact form an upload carries (:func:`line_runs`, :func:`lines_from_runs`),
+a source within the length a demo source may have (:func:`clip_source`), and counts in
+words (:func:`plural`).
 """
 
 from __future__ import annotations
@@ -18,7 +20,11 @@ from skillbus.demos.formats import RAW_FORMATS, UNITS
 from skillbus.errors import SkillbusError
 from skillbus.robot.model import N_JOINTS
 
-__all__ = ["DemoError", "RawDemo", "READER_KEYS", "demo_error", "to_radians", "line_runs", "lines_from_runs"]
+__all__ = ["DemoError", "RawDemo", "READER_KEYS", "demo_error", "to_radians", "line_runs", "lines_from_runs",
+           "clip_source", "plural", "MAX_SOURCE"]
+
+#: Characters a demo source may have (a wire string's limit is 512; some room is left).
+MAX_SOURCE = 500
 
 #: RawDemo.meta keys set by the text readers; not written to exported files.
 READER_KEYS = frozenset({"columns", "delimiter", "lines", "header_line", "units_line"})
@@ -46,7 +52,8 @@ class RawDemo:
     units : str
         "rad" or "deg".
     source : str
-        File name (basename) or stream key.
+        Where it came from: a file's path as the import was given it (relative to
+        where it ran, or absolute), a bag's path, topic and time range, a stream key.
     fmt : str
         One of :data:`~skillbus.demos.formats.RAW_FORMATS`: "ur_rtde", "csv", "json", "npz", "stream",
         "simulated", "rosbag" or "ros2".
@@ -82,7 +89,8 @@ class RawDemo:
             raise demo_error(self.source, f"has meta of type {type(self.meta).__name__}, expected a dict")
         lines = self.meta.get("lines")
         if lines is not None and len(lines) != t.shape[0]:
-            raise demo_error(self.source, f"has {len(lines)} line numbers in meta['lines'] for {t.shape[0]} samples")
+            raise demo_error(self.source, f"has {plural(len(lines), 'line number')} in meta['lines'] for "
+                                          f"{plural(t.shape[0], 'sample')}")
         object.__setattr__(self, "t", t)
         object.__setattr__(self, "q", q)
 
@@ -128,3 +136,17 @@ def to_radians(raw: RawDemo) -> np.ndarray:
         return raw.q.copy()
     raise demo_error(raw.source, f"has units {raw.units!r}, expected 'rad' or 'deg'")
 
+
+
+def plural(n: int, word: str, words: str | None = None) -> str:
+    """``n`` and the noun for it: "1 sample", "2 samples" (``words``: an irregular plural)."""
+    return f"{n} {word if n == 1 else (words or word + 's')}"
+
+
+def clip_source(path: str, rest: str = "") -> str:
+    """``"<path> <rest>"`` (or ``path`` alone) within :data:`MAX_SOURCE` characters, cutting the path's start."""
+    tail = f" {rest}" if rest else ""
+    room = MAX_SOURCE - len(tail)
+    if len(path) > room:
+        path = "..." + path[-(room - 3):]
+    return path + tail

@@ -43,7 +43,7 @@ import numpy as np
 
 from skillbus.demos.check import DemoLimits
 from skillbus.demos.formats import UNITS
-from skillbus.demos.raw import READER_KEYS, DemoError, RawDemo, demo_error
+from skillbus.demos.raw import READER_KEYS, DemoError, RawDemo, demo_error, plural
 from skillbus.robot.model import JOINT_NAMES, N_JOINTS
 
 __all__ = ["FORMATS", "JSON_FORMAT", "JSON_VERSION", "read_demo_file"]
@@ -65,7 +65,7 @@ _UNITS_COMMENT = re.compile(r"#\s*units\s*[:=]\s*(\S*)\s*$", re.IGNORECASE)
 
 
 def read_demo_file(path: str | os.PathLike, units: str | None = None, fmt: str = "auto",
-                   drop_partial_last_line: bool = False) -> RawDemo:
+                   drop_partial_last_line: bool = False, source: str | None = None) -> RawDemo:
     """Parse a demonstration file, without judging its contents (see :func:`~skillbus.demos.check.check_demo`).
 
     Parameters
@@ -78,9 +78,19 @@ def read_demo_file(path: str | os.PathLike, units: str | None = None, fmt: str =
         "auto" picks by extension (.json, .npz, .csv, .txt) and, for CSV files, by the
         header: one with a ``timestamp`` or an ``actual_q_*`` column is ur_rtde.
     drop_partial_last_line : bool
-        Text files: drop a last line that was cut off (too few fields or a truncated
-        number, no newline at the end: what stopping a recorder mid-write leaves)
-        instead of refusing the file. The dropped line is reported by check_demo.
+        Text files: drop a last line that was cut off instead of refusing the file. A
+        last line without a final newline is cut off when it has too few fields, when
+        its last field is not a number, or when its last number is shorter than every
+        other line's in that column (fewer decimals or significant digits; by two or
+        more where the column's width varies, as Python's shortest floats do) or changes
+        the column's step by more than 10 times any other line does: a recorder
+        stopped mid-write, or a log cut at a buffer boundary (real RTDE logs end at
+        4 KiB boundaries, e.g. "3.3" for 3.3577656745910645). A last line whose fields
+        are complete is data, with or without its newline. The dropped line, and why,
+        is reported by check_demo (``meta["dropped_partial_line"]``, ``meta["partial_reason"]``).
+    source : str, optional
+        The demo's source (default: the file's name); ``skillbus demos import`` passes
+        the path as given, relative to where it runs or absolute.
 
     Returns
     -------
@@ -92,7 +102,7 @@ def read_demo_file(path: str | os.PathLike, units: str | None = None, fmt: str =
         The file cannot be read or parsed; the message names the file and where.
     """
     path = Path(path)
-    source = path.name
+    source = source or path.name
     if fmt not in FORMATS:
         raise demo_error(source, f"cannot be read as fmt={fmt!r}, expected one of {', '.join(FORMATS)}")
     if units is not None and units not in UNITS:
@@ -138,6 +148,48 @@ def _is_number(text: str) -> bool:
     except ValueError:
         return False
     return True
+
+
+def _digits(field: str) -> tuple[int, int]:
+    """(decimals, significant digits) of a number as written: "-0.0350" -> (4, 3), "253" -> (0, 3)."""
+    mantissa = field.lower().split("e")[0].lstrip("+-")
+    whole, _, decimals = mantissa.partition(".")
+    return len(decimals), len((whole + decimals).lstrip("0"))
+
+
+def _cut_number(field: str, others: list[str], column: str) -> str:
+    """Why the last field of a last line without a newline looks cut short ("" if it does not).
+
+    ``others`` are the same column's fields on the lines before. Cut: fewer decimals or
+    significant digits than every other line (by two or more where the other lines'
+    counts vary, as the shortest float repr's do: a measured double is written with
+    15-17 digits, rarely fewer), or a value that changes the column's step by more than
+    10 times any other line does.
+    """
+    if not others or not _is_number(field):
+        return ""
+    mine = _digits(field)
+    theirs = [_digits(f) for f in others]
+    for m, what in enumerate(("decimal", "significant digit")):
+        counts = [d[m] for d in theirs]
+        lo, fixed = min(counts), min(counts) == max(counts)
+        if mine[m] < lo - (0 if fixed else 1):
+            return (f"its last field {field!r} (column {column}) has {plural(mine[m], what)} "
+                    f"where every other line has {lo if fixed else f'at least {lo}'}")
+    if len(others) < 3:
+        return ""
+    try:
+        values = np.array([float(f) for f in [*others[-1000:], field]])
+    except ValueError:
+        return ""
+    if not np.all(np.isfinite(values)):
+        return ""
+    change = np.abs(np.diff(values, 2))  # how much each line changes the column's step
+    usual = float(change[:-1].max())
+    if usual > 0 and change[-1] > 10 * usual:
+        return (f"its last field {field!r} (column {column}) changes the column's step by {change[-1]:.3g}, more "
+                f"than 10 times any other line does (at most {usual:.3g})")
+    return ""
 
 
 def _declared_units(value: str | None, units: str | None, source: str, what: str) -> str:
@@ -255,46 +307,68 @@ def _read_text(text: str, source: str, units: str | None, kind: str,
 
     cols = [index[n] for n in wanted]
     n_fields = len(names)
+    unfinished = not text.endswith("\n")  # no final newline: the last line may be cut off
+    cut_advice = ("a recording stopped mid-write, or a log cut at a buffer boundary (real RTDE logs end at 4 KiB "
+                  "boundaries); drop it with --drop-partial-last-line (drop_partial_last_line=True)")
     partial = None  # the file line of a cut-off last line that was dropped
+    reason = ""
     t_values: list[float] = []
     q_values: list[list[float]] = []
     line_numbers: list[int] = []
+    last_fields: list[str] = []  # each data line's last field, to judge a cut last line by
     for k in range(header_index + 1, len(lines)):
         s = lines[k].strip()
         if not s or s.startswith("#"):
             continue
         fields = split(s)
-        last = not any(x.strip() and not x.strip().startswith("#") for x in lines[k + 1:])
+        last = unfinished and not any(x.strip() and not x.strip().startswith("#") for x in lines[k + 1:])
         if len(fields) != n_fields:
             if delimiter == "," and len(fields) == n_fields + 1 and fields[-1] == "":
                 fields.pop()
-            elif last and len(fields) < n_fields and not text.endswith("\n"):
+            elif last and len(fields) < n_fields:
+                reason = (f"it has {len(fields)} of {n_fields} fields and no final newline: cut off mid-line")
                 if drop_partial_last_line:
                     partial = k + 1
                     break
                 raise demo_error(
                     source,
-                    f"line {k + 1}, the last, has {len(fields)} fields, expected {n_fields}: it looks cut off (a "
+                    f"line {k + 1}, the last, has {plural(len(fields), 'field')}, expected {n_fields}: it looks cut off (a "
                     "recording stopped mid-line, e.g. by Ctrl-C); drop it with --drop-partial-last-line "
                     "(drop_partial_last_line=True)",
                 )
             else:
                 raise demo_error(
                     source,
-                    f"line {k + 1} has {len(fields)} fields, expected {n_fields} (one per column of the header "
+                    f"line {k + 1} has {plural(len(fields), 'field')}, expected {n_fields} (one per column of the header "
                     f"on line {header_line})",
                 )
+        if last:
+            cut = _cut_number(fields[-1], last_fields, names[n_fields - 1])
+            if cut:
+                reason = f"it has no final newline, and {cut}: cut off inside its last number"
+                if drop_partial_last_line:
+                    partial = k + 1
+                    break
+                raise demo_error(source, f"line {k + 1}, the last, looks cut off inside its last number: it has no "
+                                         f"final newline, and {cut}; {cut_advice}")
         try:
             row = [float(fields[i]) for i in cols]
         except ValueError:
-            if last and drop_partial_last_line and not text.endswith("\n"):
-                partial = k + 1
-                break
             bad = next(i for i in cols if not _is_number(fields[i]))
+            if last and bad == n_fields - 1:
+                reason = (f"it has no final newline, and its last field {fields[bad]!r} (column {names[bad]}) is not "
+                          "a number: cut off inside it")
+                if drop_partial_last_line:
+                    partial = k + 1
+                    break
+                raise demo_error(source, f"line {k + 1}, the last, looks cut off: column {names[bad]}: "
+                                         f"{fields[bad]!r} is not a number and the file has no final newline; "
+                                         f"{cut_advice}") from None
             raise demo_error(source, f"line {k + 1}, column {names[bad]}: {fields[bad]!r} is not a number") from None
         t_values.append(row[0])
         q_values.append(row[1:])
         line_numbers.append(k + 1)
+        last_fields.append(fields[-1])
     meta: dict[str, Any] = {
         "columns": list(wanted),
         "delimiter": delimiter,
@@ -305,6 +379,7 @@ def _read_text(text: str, source: str, units: str | None, kind: str,
         meta["units_line"] = units_line
     if partial is not None:
         meta["dropped_partial_line"] = partial
+        meta["partial_reason"] = reason
     return RawDemo(
         t=np.array(t_values, dtype=np.float64),
         q=np.array(q_values, dtype=np.float64).reshape(-1, N_JOINTS),
@@ -365,7 +440,7 @@ def _read_json(text: str, source: str, units: str | None) -> RawDemo:
         if not isinstance(row, list):
             raise demo_error(source, f"field 'q[{i}]' is {row!r}, expected a list of {N_JOINTS} joint positions")
         if len(row) != N_JOINTS:
-            raise demo_error(source, f"field 'q[{i}]' has {len(row)} values, expected {N_JOINTS} (one per joint in "
+            raise demo_error(source, f"field 'q[{i}]' has {plural(len(row), 'value')}, expected {N_JOINTS} (one per joint in "
                                       "joint_names)")
         for j, x in enumerate(row):
             if not _json_number(x):

@@ -33,30 +33,17 @@ the transport's delays and jitter; for publishers that leave the stamp at zero).
 samples keep those times exactly, in seconds; ranges and demo sources give them as
 seconds from the first message of the topic.
 
-Rest detection
---------------
-With ``split="rest"`` a demonstration ends where the arm comes to rest and the next one
-starts where it moves again. The arm is at rest at a sample when every joint's speed is
-below ``rest_speed`` (default :data:`DEFAULT_REST_SPEED`, 0.02 rad/s), the speed being the
-joint's displacement over :data:`SPEED_WINDOW` (0.1 s) around the sample divided by its
-time: 1e-5 rad of position noise between two samples 2 ms apart (500 Hz) reads as
-5e-3 rad/s, over 0.1 s as 1e-4 rad/s. A rest must last ``rest_duration``
-(default :data:`DEFAULT_REST_DURATION`, 1 s) to separate two demonstrations: a hand
-guiding the arm slows down or hesitates for a fraction of a second within one motion,
-and a teacher who sets up the next demonstration pauses longer. 0.02 rad/s is about
-1 deg/s, 3 % of the peak joint speed of the Sect. 5.1 demos (0.64 rad/s). Each
-demonstration keeps the last rest sample before its motion and the first one after it,
-so it starts and ends at rest; the rest in between belongs to neither. The cut falls
-where the fastest joint passes ``rest_speed``: on a 3 s minimum-jerk motion of 1 rad,
-0.136 s into it and 0.9 mrad from the rest pose (docs/demos.md).
+Cutting
+-------
+Ranges and rest detection (``split="rest"``) are those of :mod:`skillbus.demos.cut`,
+which cuts demo files the same way; ranges count seconds from the first message of the
+topic on the chosen time base.
 """
 
 from __future__ import annotations
 
 import functools
-import math
 import os
-import re
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -64,8 +51,20 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from skillbus.demos.raw import DemoError, RawDemo
-from skillbus.errors import SkillbusError, UsageError
+from skillbus.demos.cut import (
+    DEFAULT_REST_DURATION,
+    DEFAULT_REST_SPEED,
+    SPEED_WINDOW,
+    SPLITS,
+    check_positive,
+    cut_windows,
+    format_range,
+    joint_speeds,
+    parse_range,
+    rest_pieces,
+)
+from skillbus.demos.raw import DemoError, RawDemo, clip_source, plural
+from skillbus.errors import SkillbusError
 from skillbus.robot.model import JOINT_NAMES
 
 if TYPE_CHECKING:
@@ -98,21 +97,11 @@ __all__ = [
 DEFAULT_TOPIC = "/joint_states"
 #: Values of ``stamps``: the messages' header stamps, or the bag's receive times.
 STAMPS = ("header", "bag")
-#: Values of ``split``: one demonstration per range (the whole bag without ranges), or
-#: one per motion between rests.
-SPLITS = ("none", "rest")
-#: rad/s: every joint slower than this is at rest.
-DEFAULT_REST_SPEED = 0.02
-#: s: a rest at least this long separates two demonstrations.
-DEFAULT_REST_DURATION = 1.0
-#: s: joint speeds for rest detection are displacements over this window around a sample.
-SPEED_WINDOW = 0.1
 #: The message type read, as rosbags names it for ROS 1 and ROS 2 alike.
 JOINT_STATE = "sensor_msgs/msg/JointState"
 
 _BAG_SUFFIXES = (".bag", ".db3", ".mcap")
 _EXPECTED_BAG = "expected a rosbag2 directory (with metadata.yaml), its .db3 or .mcap file, or a ROS 1 .bag file"
-_RANGE = re.compile(r"^\s*([^:]*?)\s*:\s*([^:]*?)\s*$")
 
 
 def _error(bag: str, text: str) -> DemoError:
@@ -198,39 +187,6 @@ def _resolve(path: Path, bag: str) -> tuple[Path, str]:
     raise _error(bag, f"has the extension {path.suffix or '(none)'!r}; {_EXPECTED_BAG}")
 
 
-# ----------------------------------------------------------------------- ranges
-def parse_range(text: str) -> tuple[float, float | None]:
-    """``"START:END"`` in seconds from the first message -> (start, end); ``"START:"`` runs to the end (None).
-
-    An empty START is 0. Raises ValueError with the expected form.
-    """
-    m = _RANGE.match(text)
-    form = "expected START:END in seconds from the first message, e.g. 2.5:8 (START: runs to the end)"
-    if m is None:
-        raise ValueError(f"range {text!r}: {form}")
-    values: list[float | None] = []
-    for part, default in ((m.group(1), 0.0), (m.group(2), None)):
-        if part == "":
-            values.append(default)
-            continue
-        try:
-            v = float(part)
-        except ValueError:
-            raise ValueError(f"range {text!r}: {part!r} is not a number; {form}") from None
-        if not math.isfinite(v) or v < 0:
-            raise ValueError(f"range {text!r}: {part!r} is not a time >= 0; {form}")
-        values.append(v)
-    start, end = values
-    assert start is not None
-    if end is not None and end <= start:
-        raise ValueError(f"range {text!r} does not end after it starts; {form}")
-    return start, end
-
-
-def _format_range(start: float, end: float | None) -> str:
-    return f"{start:g}:{'' if end is None else f'{end:g}'}"
-
-
 # ---------------------------------------------------------------------- reading
 @functools.cache
 def _typestore(kind: str):
@@ -280,7 +236,7 @@ def _decoder(reader: AnyReader, kind: str) -> Callable[[bytes], Any]:
 
 
 def _topic_list(topics: dict, only_joint_states: bool) -> str:
-    names = [f"{name} ({info.msgcount} messages)" if only_joint_states else f"{name} ({info.msgtype})"
+    names = [f"{name} ({plural(info.msgcount, 'message')})" if only_joint_states else f"{name} ({info.msgtype})"
              for name, info in sorted(topics.items()) if not only_joint_states or info.msgtype == JOINT_STATE]
     return ", ".join(names)
 
@@ -428,75 +384,6 @@ def header_stamp_ns(msg: Any) -> int:
 
 
 # --------------------------------------------------------------------- cutting
-def joint_speeds(t: np.ndarray, q: np.ndarray, window: float = SPEED_WINDOW) -> np.ndarray:
-    """The largest joint speed at each sample (rad/s), over ``window`` seconds around it.
-
-    The speed at sample i is max_j |q[b, j] - q[a, j]| / (t[b] - t[a]), a the last sample
-    at or before t[i] - window / 2 and b the first at or after t[i] + window / 2 (or the
-    first and last samples). Averaging over a window, not over one sample step, keeps
-    encoder noise at a high sampling rate from looking like motion. ``t`` must be
-    non-decreasing.
-    """
-    t = np.asarray(t, dtype=np.float64)
-    q = np.asarray(q, dtype=np.float64)
-    n = t.shape[0]
-    if n < 2:
-        return np.zeros(n)
-    i = np.arange(n)
-    h = window / 2
-    a = np.clip(np.searchsorted(t, t - h, side="right") - 1, 0, i)
-    b = np.clip(np.searchsorted(t, t + h, side="left"), i, n - 1)
-    dt = t[b] - t[a]
-    dq = np.abs(q[b] - q[a]).max(axis=1)
-    moving = dt > 0
-    speed = np.zeros(n)
-    speed[moving] = dq[moving] / dt[moving]
-    return speed
-
-
-def rest_pieces(t: np.ndarray, q: np.ndarray, rest_speed: float = DEFAULT_REST_SPEED,
-                rest_duration: float = DEFAULT_REST_DURATION) -> list[tuple[int, int]]:
-    """The motions between rests, as (first, last) sample indices (both included).
-
-    A rest is a run of samples whose :func:`joint_speeds` are all below ``rest_speed``
-    and that lasts at least ``rest_duration`` seconds. Each motion runs from the last
-    sample of the rest before it (or the first sample) to the first sample of the rest
-    after it (or the last sample). No rest: one piece, everything. Only rest: none.
-    """
-    _check_positive("rest_speed", rest_speed, "rad/s")
-    _check_positive("rest_duration", rest_duration, "s")
-    t = np.asarray(t, dtype=np.float64)
-    n = t.shape[0]
-    if n == 0:
-        return []
-    still = np.concatenate(([False], joint_speeds(t, q) < rest_speed, [False]))
-    edges = np.flatnonzero(np.diff(still.astype(np.int8)))
-    runs = [(int(s), int(e) - 1) for s, e in zip(edges[::2], edges[1::2], strict=True)]  # (first, last) still sample
-    rests = [(s, e) for s, e in runs if t[e] - t[s] >= rest_duration]
-    pieces = []
-    start = 0
-    for first, last in rests:
-        if first > start:
-            pieces.append((start, first))
-        start = last
-    if start < n - 1:
-        pieces.append((start, n - 1))
-    return pieces
-
-
-def _check_positive(name: str, value: float, unit: str) -> None:
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not (math.isfinite(value) and value > 0):
-        raise UsageError(f"{name} is {value!r}, expected a number > 0 ({unit})")
-
-
-def _clip_source(bag: str, rest: str) -> str:
-    """``"<bag> <rest>"`` within the 512 characters a demo source may have, cutting the bag path's start."""
-    room = 500 - len(rest)
-    if len(bag) > room:
-        bag = "..." + bag[-(room - 3):]
-    return f"{bag} {rest}"
-
-
 def cut_demos(states: JointStates, stamps: str = "header", split: str = "none",
               ranges: Sequence[tuple[float, float | None]] = (), rest_speed: float = DEFAULT_REST_SPEED,
               rest_duration: float = DEFAULT_REST_DURATION) -> list[RawDemo]:
@@ -537,8 +424,8 @@ def cut_demos(states: JointStates, stamps: str = "header", split: str = "none",
     if split not in SPLITS:
         raise ValueError(f"split is {split!r}, expected 'none' or 'rest'")
     if split == "rest":
-        _check_positive("rest_speed", rest_speed, "rad/s")
-        _check_positive("rest_duration", rest_duration, "s")
+        check_positive("rest_speed", rest_speed, "rad/s")
+        check_positive("rest_duration", rest_duration, "s")
     ns = states.stamps_ns(stamps)
     bag, where = states.bag, f"topic '{states.topic}'"
     if stamps == "header":
@@ -555,62 +442,32 @@ def cut_demos(states: JointStates, stamps: str = "header", split: str = "none",
         raise _error(bag, f"{where}: the {stamps} stamp of message {k} is {(ns[k - 1] - ns[k]) / 1e9:.6f} s before "
                           f"that of message {k - 1}: time goes backwards{hint}")
     rel = (ns - ns[0]) / 1e9
-    last = float(rel[-1])
-    windows: list[tuple[int, int, tuple[float, float | None] | None]] = []
-    if not ranges:
-        windows.append((0, states.n_messages - 1, None))
-    stops = [last if end is None else end for _, end in ranges]
-    for i, (start, end) in enumerate(ranges):
-        label = _format_range(start, end)
-        if start > last:
-            raise _error(bag, f"{where}: range {label} s starts after the last message, at {last:.3f} s from the first")
-        if end is not None and end > last:
-            raise _error(bag, f"{where}: range {label} s ends after the last message, at {last:.3f} s from the "
-                              f"first; write {_format_range(start, None)} to run to the end")
-        for j in range(i):
-            if start <= stops[j] and ranges[j][0] <= stops[i]:
-                raise _error(bag, f"{where}: ranges {_format_range(*ranges[j])} and {label} s overlap; "
-                                  "each sample belongs to one demonstration at most")
-        stop = stops[i]
-        inside = np.flatnonzero((rel >= start) & (rel <= stop))
-        if inside.size == 0:
-            raise _error(bag, f"{where}: range {label} s holds no message")
-        windows.append((int(inside[0]), int(inside[-1]), (start, end)))
-
+    windows = cut_windows(rel, states.q, lambda text: _error(bag, f"{where}: {text}"), split=split, ranges=ranges,
+                          rest_speed=rest_speed, rest_duration=rest_duration, unit="message")
     t = ns / 1e9
     raws = []
-    for first, last_index, window in windows:
+    for a, b, window in windows:
+        meta: dict[str, Any] = {
+            "bag": bag,
+            "bag_format": states.kind,
+            "topic": states.topic,
+            "stamps": stamps,
+            "split": split,
+            "messages": [a, b],
+            "from_s": float(rel[a]),
+            "to_s": float(rel[b]),
+        }
+        if window is not None:
+            meta["range"] = format_range(*window)
         if split == "rest":
-            pieces = [(first + a, first + b) for a, b in
-                      rest_pieces(rel[first:last_index + 1], states.q[first:last_index + 1], rest_speed, rest_duration)]
-            if not pieces:
-                span = f"range {_format_range(*window)} s" if window else f"all {rel[last_index] - rel[first]:.3f} s"
-                raise _error(bag, f"{where}: no motion found: in {span} every joint stays below "
-                                  f"{rest_speed:g} rad/s (the rest speed); lower it or cut by time ranges")
-        else:
-            pieces = [(first, last_index)]
-        for a, b in pieces:
-            meta: dict[str, Any] = {
-                "bag": bag,
-                "bag_format": states.kind,
-                "topic": states.topic,
-                "stamps": stamps,
-                "split": split,
-                "messages": [a, b],
-                "from_s": float(rel[a]),
-                "to_s": float(rel[b]),
-            }
-            if window is not None:
-                meta["range"] = _format_range(*window)
-            if split == "rest":
-                meta["rest_speed"] = float(rest_speed)
-                meta["rest_duration"] = float(rest_duration)
-            if states.ignored:
-                meta["ignored_joints"] = list(states.ignored)
-            raws.append(RawDemo(
-                t=t[a:b + 1], q=states.q[a:b + 1], units="rad", fmt="rosbag",
-                source=_clip_source(bag, f"{states.topic} {rel[a]:.3f}-{rel[b]:.3f} s"), meta=meta,
-            ))
+            meta["rest_speed"] = float(rest_speed)
+            meta["rest_duration"] = float(rest_duration)
+        if states.ignored:
+            meta["ignored_joints"] = list(states.ignored)
+        raws.append(RawDemo(
+            t=t[a:b + 1], q=states.q[a:b + 1], units="rad", fmt="rosbag",
+            source=clip_source(bag, f"{states.topic} {rel[a]:.3f}-{rel[b]:.3f} s"), meta=meta,
+        ))
     return raws
 
 
