@@ -16,6 +16,13 @@ def _arguments(p: argparse.ArgumentParser) -> None:
 
 
 def _learn(args: argparse.Namespace) -> int:
+    if args.from_execution is not None:
+        from skillbus_learner.from_execution import check_args, step_from_execution
+
+        check_args(args)
+        out = step_from_execution(args.from_execution, args.out, args.run)
+        print(f"run written to {out}")
+        return 0
     from skillbus_learner.run import config_from_args, run
 
     out = run(config_from_args(args))

@@ -78,6 +78,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("task", type=Path, nargs="?", default=None, help="task file (TOML), e.g. tasks/paper_5_1.toml")
     parser.add_argument("--resume", type=Path, default=None, metavar="RUN",
                         help="continue an interrupted run folder from its last checkpoint (no TASK)")
+    parser.add_argument("--from-execution", type=Path, default=None, metavar="REC",
+                        help="one ILC step, offline, from an execution recording of an exported ilc run "
+                             "(the ur-rtde script's --record; docs/robot.md); --out is the new run folder")
+    parser.add_argument("--run", type=Path, default=None, metavar="RUN",
+                        help="--from-execution: the executed run's folder (default: the one the recording names)")
     parser.add_argument("--algorithm", choices=ALGORITHMS, default="bayes-pi2")
     parser.add_argument("--seed", type=int, default=0, help="seed of the exploration noise")
     parser.add_argument("--updates", type=int, default=None, help="maximum number of updates (overrides the task)")

@@ -202,7 +202,7 @@ def test_ur_rtde_script_dry_run_prints_what_it_would_send(run_dir, stored, tmp_p
     assert export_cli(str(run_dir), "--format", "ur-rtde", "--out", str(out)) == 0
     assert out.stat().st_mode & 0o111  # executable
     imports = {line.split()[1] for line in out.read_text().splitlines() if line.startswith("import ")}
-    assert imports == {"argparse", "os", "sys"}  # stdlib only: ur_rtde is imported to move the robot, not before
+    assert imports == {"argparse", "os", "sys", "time"}  # stdlib only: ur_rtde is imported to move the robot, not before
     # -I: isolated from PYTHONPATH and the user's site-packages; run from an empty folder.
     proc = subprocess.run([sys.executable, "-I", str(out), "--dry-run"], cwd=tmp_path, capture_output=True,
                           text=True, timeout=60)

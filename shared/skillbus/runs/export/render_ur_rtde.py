@@ -65,6 +65,13 @@ def render_ur_rtde(traj: SkillTrajectory, opts: ExportOptions) -> str:
     ]
     data = [
         f"DESCRIPTION = {traj.describe()!r}",
+        f"RUN = {safe(traj.run.name)!r}  # the run folder's name",
+        f"RUN_PATH = {safe(str(traj.run.resolve()))!r}  # the run folder, as the export read it",
+        f"TASK = {safe(traj.task)!r}",
+        f"TASK_DIGEST = {traj.task_digest!r}",
+        f"POLICY = {traj.policy!r}",
+        f"UPDATE = {traj.update!r}",
+        f"TIME_SCALE = {float(traj.time_scale)!r}",
         f"JOINT_NAMES = {tuple(JOINT_NAMES)!r}",
         f"RATE = {traj.rate!r}  # Hz: servoJ's period is 1 / RATE",
         f"LOOKAHEAD = {float(opts.lookahead)!r}  # s, servoj lookahead_time",

@@ -7,14 +7,26 @@ stands it holds placeholder data, three samples at rest at one pose, not a skill
 
     python3 THIS_FILE --dry-run                  # check the limits, print every command; no robot
     python3 THIS_FILE --robot-ip 192.168.1.10    # move the robot (pip install ur_rtde; docs/robot.md)
+
+Moving the robot, it records the execution (RTDE at the rate: docs/robot.md, "Execution
+recordings") to --record PATH, by default a CSV next to this file, for
+`skillbus learn --from-execution PATH` and `skillbus demos import PATH`.
 """
 
 import argparse
 import os
 import sys
+import time
 
 # skillbus export: the skill's data, from here
 DESCRIPTION = 'placeholder data, not a learned skill: three samples at rest at one pose'
+RUN = 'placeholder'  # the run folder's name
+RUN_PATH = 'placeholder'  # the run folder, as the export read it
+TASK = 'placeholder'
+TASK_DIGEST = '0000000000000000000000000000000000000000000000000000000000000000'
+POLICY = 'final'
+UPDATE = 0
+TIME_SCALE = 1.0
 JOINT_NAMES = ('shoulder_pan_joint', 'shoulder_lift_joint', 'elbow_joint', 'wrist_1_joint', 'wrist_2_joint', 'wrist_3_joint')
 RATE = 125.0  # Hz: servoJ's period is 1 / RATE
 LOOKAHEAD = 0.1  # s, servoj lookahead_time
@@ -34,6 +46,14 @@ TRAJECTORY = (
     (0.00000000, -1.57079633, 1.57079633, -1.57079633, -1.57079633, 0.00000000),
 )
 # skillbus export: to here
+
+#: s of RTDE samples recorded after the last servoJ: the arm settling at the last pose.
+SETTLE = 0.25
+#: ur_rtde's RTDEReceiveInterface variables, and the recording's columns (RTDE's names).
+RECORD_VARIABLES = ["timestamp", "target_q", "actual_q", "actual_qd", "safety_mode", "robot_mode", "runtime_state",
+                    "speed_scaling"]
+RECORD_COLUMNS = (["timestamp"] + ["%s_%d" % (v, j) for v in ("target_q", "actual_q", "actual_qd") for j in range(6)]
+                  + RECORD_VARIABLES[4:])
 
 
 def check_limits():
@@ -74,7 +94,13 @@ def main(argv=None):
     parser.add_argument("--dry-run", action="store_true",
                         help="check the limits and print every command it would send; connect to nothing")
     parser.add_argument("--yes", action="store_true", help="do not ask for confirmation before the robot moves")
+    parser.add_argument("--record", metavar="PATH", default=None,
+                        help="the execution recording (default: THIS_FILE's name with .execution-<time>.csv, "
+                             "next to it)")
     args = parser.parse_args(argv)
+    record = args.record or default_record_path()
+    if not os.path.isdir(os.path.dirname(os.path.abspath(record))):
+        parser.error("--record %s: its folder does not exist" % record)
     if not args.dry_run and not args.robot_ip:
         parser.error("--robot-ip is required unless --dry-run")
     print(DESCRIPTION)
@@ -86,19 +112,26 @@ def main(argv=None):
           % (len(TRAJECTORY), MAX_SPEED, MAX_ACCELERATION))
     dt = 1.0 / RATE
     if args.dry_run:
+        print("RTDEReceiveInterface(%r, %r, %r)" % (args.robot_ip or "ROBOT_IP", RATE, RECORD_VARIABLES))
         print("RTDEControlInterface(%r, %r)" % (args.robot_ip or "ROBOT_IP", RATE))
         print("moveJ(%s, %r, %r)" % (fmt(TRAJECTORY[0]), MOVEJ_SPEED, MOVEJ_ACCELERATION))
         for q in TRAJECTORY:
             print("servoJ(%s, 0.0, 0.0, %r, %r, %r)" % (fmt(q), dt, LOOKAHEAD, GAIN))
         print("servoStop(%r)" % STOP_DECELERATION)
         print("stopScript()")
+        print("recording: would be written to %s (an RTDE sample per servoJ, and %g s after the last)"
+              % (record, SETTLE))
         print("dry run: nothing was sent")
         return 0
     try:
         from rtde_control import RTDEControlInterface
+        from rtde_receive import RTDEReceiveInterface
     except ImportError:
         print("ur_rtde is not installed: pip install ur_rtde (or run with --dry-run)", file=sys.stderr)
         return 2
+    rtde_r = RTDEReceiveInterface(args.robot_ip, RATE, RECORD_VARIABLES)
+    rows = []
+    run = {"outcome": "not started", "streamed": 0}
     rtde_c = RTDEControlInterface(args.robot_ip, RATE)
     try:
         if not args.yes:
@@ -110,22 +143,69 @@ def main(argv=None):
                 return 1
         if not rtde_c.moveJ(list(TRAJECTORY[0]), MOVEJ_SPEED, MOVEJ_ACCELERATION):
             print("moveJ to the first pose failed (protective stop? see the teach pendant)", file=sys.stderr)
+            run["outcome"] = "moveJ to the first pose failed"
             return 3
+        run["outcome"] = "interrupted during the stream"
         for k, q in enumerate(TRAJECTORY):
             t_start = rtde_c.initPeriod()
             if not rtde_c.servoJ(list(q), 0.0, 0.0, dt, LOOKAHEAD, GAIN):
+                run["outcome"] = "servoJ refused at sample %d (t = %.3f s)" % (k, k * dt)
                 print("servoJ refused at sample %d (t = %.3f s): the controller stopped the program "
                       "(protective stop? see the teach pendant)" % (k, k * dt), file=sys.stderr)
                 return 3
+            run["streamed"] = k + 1
+            rows.append(rtde_sample(rtde_r))  # row 0: the skill's t = 0
             rtde_c.waitPeriod(t_start)
+        run["outcome"] = "interrupted while settling"
+        for _ in range(int(round(SETTLE * RATE))):
+            t_start = rtde_c.initPeriod()
+            rows.append(rtde_sample(rtde_r))
+            rtde_c.waitPeriod(t_start)
+        run["outcome"] = "completed"
         print("done: %d samples streamed" % len(TRAJECTORY))
         return 0
-    finally:  # also on Ctrl-C: stop the servo stream and the control script
+    finally:  # also on Ctrl-C: stop the servo stream and the control script, keep what was recorded
         try:
             rtde_c.servoStop(STOP_DECELERATION)
         except TypeError:  # ur_rtde before 1.5: servoStop() has no deceleration
             rtde_c.servoStop()
         rtde_c.stopScript()
+        rtde_r.disconnect()
+        if rows:
+            write_recording(record, rows, run["outcome"], run["streamed"])
+            print("recording: %d samples written to %s" % (len(rows), record))
+
+
+def default_record_path():
+    """THIS_FILE's name with .execution-<local time>.csv, in its folder."""
+    script = sys.argv[0] if sys.argv[0].endswith(".py") else "skill.py"
+    stem = os.path.splitext(os.path.abspath(script))[0]
+    return "%s.execution-%s.csv" % (stem, time.strftime("%Y%m%d-%H%M%S"))
+
+
+def rtde_sample(rtde_r):
+    """One row of the recording: RECORD_COLUMNS of the latest RTDE package."""
+    return ([rtde_r.getTimestamp()] + list(rtde_r.getTargetQ()) + list(rtde_r.getActualQ())
+            + list(rtde_r.getActualQd()) + [rtde_r.getSafetyMode(), rtde_r.getRobotMode(), rtde_r.getRuntimeState(),
+                                            rtde_r.getSpeedScaling()])
+
+
+def write_recording(path, rows, outcome, streamed):
+    """The execution recording (docs/robot.md): '# key: value' lines naming the run, then RTDE's CSV."""
+    header = (("format", "skillbus-execution"), ("version", 1), ("units", "rad"), ("run", RUN), ("run_path", RUN_PATH),
+              ("task", TASK), ("task_digest", TASK_DIGEST), ("policy", POLICY), ("update", UPDATE),
+              ("export_rate", repr(float(RATE))), ("time_scale", repr(float(TIME_SCALE))),
+              ("lookahead", repr(float(LOOKAHEAD))), ("gain", repr(float(GAIN))),
+              ("skill_duration", repr((len(TRAJECTORY) - 1) / RATE)), ("skill_start", repr(float(rows[0][0]))),
+              ("streamed", streamed), ("outcome", outcome))
+    lines = ["# skillbus execution recording: " + DESCRIPTION]
+    lines += ["# %s: %s" % (key, " ".join(str(value).split())) for key, value in header]
+    lines.append(",".join(RECORD_COLUMNS))
+    for row in rows:
+        # safety_mode, robot_mode and runtime_state (columns 19 .. 21) are integers; the rest floats, exact.
+        lines.append(",".join(str(int(v)) if 19 <= k <= 21 else repr(float(v)) for k, v in enumerate(row)))
+    with open(path, "w") as f:
+        f.write("\n".join(lines) + "\n")
 
 
 if __name__ == "__main__":
