@@ -34,6 +34,7 @@ ERRORS = [
     ("skillbus.task.cartesian", "CartesianError", ValueError),
     ("skillbus.runs.export.options", "ExportError", ValueError),
     ("skillbus.runs.folder", "RunFolderError", ValueError),
+    ("skillbus.runs.execution", "ExecutionError", ValueError),
     ("skillbus.demos.raw", "DemoError", ValueError),
     ("skillbus.calib.recording", "CalibrationError", ValueError),
     ("skillbus.demos.fit", "DemoFitError", ValueError),
