@@ -12,6 +12,7 @@ from typing import Any
 #: name -> the module of this package that defines it
 _FACE = {
     "Execution": "sim",
+    "JointLoop": "sim",
     "FLANGE_LINK": "model",
     "JOINT_NAMES": "model",
     "ModelError": "model",

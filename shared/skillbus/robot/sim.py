@@ -55,6 +55,7 @@ __all__ = [
     "FLANGE_LINK",
     "SimConfig",
     "Execution",
+    "JointLoop",
     "ProtectiveStop",
     "UR5Sim",
     "urdf_path",
@@ -412,6 +413,31 @@ class UR5Sim:
             torque[1 : last + 1] = [tau for _, tau in rows]
         return ex_q, ex_qd, torque
 
+    def joint_loop(self, start: np.ndarray, gain_path: np.ndarray, start_velocity: np.ndarray | None = None
+                   ) -> JointLoop:
+        """A UR profile's joint loop run one control step at a time, for a controller emulator.
+
+        :meth:`execute` runs the same loop over a whole target in one go; a
+        :class:`JointLoop` takes the controller's target step by step, as a controller
+        receives a stream. Started at rest at ``start`` with the gains of
+        ``gain_path`` and fed the target :meth:`execute` makes, its steps are
+        :meth:`execute`'s executed motion, bit for bit.
+
+        Parameters
+        ----------
+        start : array, shape (6,)
+            Where the arm is (rad); the simulated arm is reset there.
+        gain_path : array, shape (n, 6)
+            The poses whose smallest inertia sets the joint loop's gains (``execute``
+            uses the whole controller target).
+        start_velocity : array, shape (6,), optional
+            The arm's joint velocities (rad/s); at rest by default.
+        """
+        if not self.config.is_ur:
+            raise ValueError(f"joint_loop needs a UR profile (ur5-cb3, ur5e), not {self.config.profile!r}")
+        return JointLoop(self, np.asarray(start, dtype=float), np.asarray(gain_path, dtype=float),
+                         None if start_velocity is None else np.asarray(start_velocity, dtype=float))
+
     # --------------------------------------------------------------- kinematics
     def flange_pose(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Forward kinematics of the tool flange (``tool0``).
@@ -486,6 +512,89 @@ class UR5Sim:
             "floor_penetration": float(max(0.0, -lowest)),
             "lowest_link": lowest_link,
         }
+
+
+class JointLoop:
+    """The joint loop of :meth:`UR5Sim.execute` one control step at a time (see
+    :meth:`UR5Sim.joint_loop`, which makes one). It drives the simulator it was made
+    from: one loop at a time per simulator."""
+
+    def __init__(self, sim: UR5Sim, start: np.ndarray, gain_path: np.ndarray,
+                 start_velocity: np.ndarray | None) -> None:
+        cfg = sim.config
+        model = sim._model
+        assert model is not None
+        self._sim = sim
+        self._model = model
+        kp, kd = model.gains(gain_path)
+        self._joint_params = list(zip(kp, kd, cfg.viscous_friction, cfg.coulomb_friction, sim.effort.tolist(),
+                                      strict=True))
+        self._frac = (np.arange(cfg.physics_substeps) / cfg.physics_substeps)[None, :, None]
+        self._viscous = np.asarray(cfg.viscous_friction)
+        self._coulomb = np.asarray(cfg.coulomb_friction)
+        sim._reset(start, start_velocity)
+        self._row = pybullet.getJointStates(sim.robot, sim.joint_indices, physicsClientId=sim._client)
+
+    def step(self, q_from: np.ndarray, q_to: np.ndarray, qd_to: np.ndarray, qdd_to: np.ndarray
+             ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """One control step along the controller's target from ``q_from`` to ``q_to``.
+
+        Parameters
+        ----------
+        q_from, q_to : arrays, shape (6,)
+            The target at the start and at the end of the step (rad).
+        qd_to, qdd_to : arrays, shape (6,)
+            The target's velocity and acceleration at the end of the step (backward
+            differences, as :meth:`UR5Sim.execute` takes them).
+
+        Returns
+        -------
+        q, qd, torque : arrays, shape (6,)
+            The arm's joint positions and velocities at the end of the step, and the
+            torques of its last physics step.
+        """
+        sim, cfg = self._sim, self._sim.config
+        q_from = np.asarray(q_from, dtype=float)[None, :]
+        q_to = np.asarray(q_to, dtype=float)[None, :]
+        qd_row = np.asarray(qd_to, dtype=float)[None, :]
+        qdd_row = np.asarray(qdd_to, dtype=float)[None, :]
+        # The same expressions as UR5Sim._joint_loop, on one row.
+        sub_targets = (q_from[:, None, :] + self._frac * (q_to - q_from)[:, None, :]).tolist()[0]
+        velocity = qd_row[0].tolist()
+        ff = self._model.inverse_dynamics(q_to, qd_row, qdd_row)
+        if cfg.friction_compensation > 0:
+            v = qd_row
+            compensated = cfg.friction_compensation * (self._viscous * v + self._coulomb * np.tanh(
+                v * _COULOMB_SHARPNESS))
+            ff = (np.asarray(ff).reshape(-1, N_JOINTS) + compensated).tolist()
+        ff_row = ff[0]
+        c, robot, joints = sim._client, sim.robot, sim.joint_indices
+        control, step, states = pybullet.setJointMotorControlArray, pybullet.stepSimulation, pybullet.getJointStates
+        TORQUE = pybullet.TORQUE_CONTROL
+        tanh = math.tanh
+        row = self._row
+        tau: list[float] = []
+        for target in sub_targets:
+            tau = [
+                min(max(f + a * (x - s[0]) + b * (v - s[1]) - fv * s[1] - fc * tanh(s[1] * _COULOMB_SHARPNESS),
+                        -e), e)
+                for f, x, v, s, (a, b, fv, fc, e) in zip(ff_row, target, velocity, row, self._joint_params)  # noqa: B905
+            ]
+            control(robot, joints, TORQUE, forces=tau, physicsClientId=c)
+            step(physicsClientId=c)
+            row = states(robot, joints, physicsClientId=c)
+        self._row = row
+        return (np.array([s[0] for s in row]), np.array([s[1] for s in row]), np.array(tau))
+
+    def contact(self, q: np.ndarray) -> ProtectiveStop | None:
+        """The protective stop of the arm at ``q`` touching the floor or itself (step 0), else None."""
+        cfg = self._sim.config
+        hit = self._model._contact(np.asarray(q, dtype=float))
+        if hit is None:
+            return None
+        reason, detail = hit
+        return ProtectiveStop(reason=reason, step=0, time=0.0, joint="", value=0.0,
+                              limit=cfg.floor_height if reason == "floor contact" else 0.0, detail=detail)
 
 
 # ---------------------------------------------------------------------- UR profiles

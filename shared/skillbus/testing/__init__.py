@@ -1,6 +1,6 @@
 """What tests and benchmarks start services with: the process harness and the emulated WAN.
 
-Modules: ``harness``, ``wanlab``. The names below
+Modules: ``harness``, ``wanlab``, ``ur_emulator`` (a UR controller for ur_rtde). The names below
 are their faces, loaded on first use: importing the package loads none of its modules, so a
 command pays only for what it runs."""
 
@@ -11,12 +11,18 @@ from typing import Any
 
 #: name -> the module of this package that defines it
 _FACE = {
+    "EmulatorConfig": "ur_emulator",
+    "EmulatorProcess": "ur_emulator",
     "Host": "wanlab",
     "OTHER_CLASS": "harness",
+    "URControllerEmulator": "ur_emulator",
     "ServiceError": "harness",
     "Services": "harness",
     "Wan": "wanlab",
+    "emulator_sim_config": "ur_emulator",
+    "free_loopback_host": "ur_emulator",
     "free_port": "harness",
+    "start_ur_emulator": "ur_emulator",
     "stop_processes": "harness",
     "unavailable": "wanlab",
     "wait_for_queryable": "harness",

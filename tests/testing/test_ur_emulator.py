@@ -1,0 +1,195 @@
+"""The UR controller emulator against the real ur_rtde client (PyPI ur-rtde).
+
+Each test starts its emulator as a process on its own loopback address; ur_rtde's
+clients run in the test's process (their constructors hold the GIL, so an emulator
+thread in the same process could not answer them).
+"""
+
+from __future__ import annotations
+
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from skillbus.robot.sim import UR5Sim, servo_target
+from skillbus.testing.ur_emulator import emulator_sim_config, start_ur_emulator
+
+rtde_control = pytest.importorskip("rtde_control", reason="ur_rtde (PyPI ur-rtde) is not installed")
+rtde_receive = pytest.importorskip("rtde_receive", reason="ur_rtde (PyPI ur-rtde) is not installed")
+
+pytestmark = [pytest.mark.processes, pytest.mark.slow]
+
+START = np.array([0.1, -1.4, 1.5, -1.7, -1.5708, 0.2])
+DT = 1.0 / 125.0
+LOOKAHEAD, GAIN = 0.03, 2000.0  # the ur5-cb3 profile's servoj parameters
+
+
+def _command(n_steps: int) -> np.ndarray:
+    """A smooth streamed command (n_steps, 6); row 0 is the start."""
+    t = np.arange(n_steps) * DT
+    shape = 0.5 * (1.0 - np.cos(np.pi * np.clip(t / t[-1], 0.0, 1.0)))
+    return START + shape[:, None] * np.array([0.3, -0.2, 0.25, 0.3, 0.2, -0.3])
+
+
+def _stream(control, q_cmd: np.ndarray) -> list[bool]:
+    """servoJ every row after the start at the control rate, as a roll-out does, until one is refused."""
+    sent = []
+    for q in q_cmd[1:]:
+        t0 = control.initPeriod()
+        sent.append(control.servoJ(q.tolist(), 0.5, 0.5, DT, LOOKAHEAD, GAIN))
+        if not sent[-1]:
+            break
+        control.waitPeriod(t0)
+    return sent
+
+
+def _servo_rows(log: dict[str, np.ndarray]) -> np.ndarray:
+    """The cycle-log rows of the first servo stream, ordered by its step (1, 2, ...)."""
+    rows = np.flatnonzero(log["motion"] == "servo")
+    breaks = np.flatnonzero(np.diff(rows) != 1)
+    if breaks.size:
+        rows = rows[: breaks[0] + 1]
+    assert list(log["motion_step"][rows]) == list(range(1, len(rows) + 1))
+    return rows
+
+
+def test_receive_reads_the_simulated_arm(tmp_path: Path) -> None:
+    with start_ur_emulator(tmp_path, start_q=START) as emu:
+        receive = rtde_receive.RTDEReceiveInterface(emu.host)
+        try:
+            assert receive.getActualQ() == START.tolist()  # bit for bit: doubles pass unchanged
+            assert receive.getTargetQ() == START.tolist()
+            assert receive.getSafetyMode() == 1 and receive.getRobotMode() == 7
+            assert not receive.isProtectiveStopped()
+            t0 = receive.getTimestamp()
+            time.sleep(0.1)
+            t1 = receive.getTimestamp()
+            assert t1 > t0 and abs(round((t1 - t0) / DT) * DT - (t1 - t0)) < 1e-9  # the 125 Hz grid
+        finally:
+            receive.disconnect()
+
+
+def test_movej_then_servoj_stream_executes_as_the_profile(tmp_path: Path) -> None:
+    """ur_rtde's moveJ then a servoJ stream: the emulated arm's motion is UR5Sim.execute's, bit for bit."""
+    cfg = emulator_sim_config("ur5-cb3")
+    q_cmd = _command(100)
+    q_target = servo_target(q_cmd, START, cfg)
+    seen: list[tuple[float, list[float]]] = []
+    with start_ur_emulator(tmp_path, servo_gain_path=q_target) as emu:
+        receive = rtde_receive.RTDEReceiveInterface(emu.host)
+        control = rtde_control.RTDEControlInterface(emu.host)
+        try:
+            assert control.isProgramRunning()
+            assert control.moveJ(START.tolist(), 1.0, 1.4)
+            assert receive.getActualQ() == START.tolist()  # a finished moveJ rests at its goal
+            for q in q_cmd[1:]:
+                t0 = control.initPeriod()
+                assert control.servoJ(q.tolist(), 0.5, 0.5, DT, LOOKAHEAD, GAIN)
+                seen.append((receive.getTimestamp(), receive.getActualQ()))
+                control.waitPeriod(t0)
+            assert control.servoStop(10.0)
+            control.stopScript()
+        finally:
+            control.disconnect()
+            receive.disconnect()
+        log = emu.stop()
+    rows = _servo_rows(log)
+    with UR5Sim(cfg) as sim:
+        expected = sim.execute(q_cmd, np.zeros_like(q_cmd), START)
+    n = len(q_cmd) - 1
+    assert len(rows) >= n
+    assert np.array_equal(log["q_target"][rows[:n]], expected.q_target[1:])
+    assert np.array_equal(log["q"][rows[:n]], expected.q[1:])
+    # What ur_rtde read is what the emulator executed, at the same cycle.
+    by_time = {round(float(t) / DT): q for t, q in zip(log["timestamp"], log["q"], strict=True)}
+    for stamp, q in seen:
+        assert np.array_equal(by_time[round(stamp / DT)], q)
+    assert list(log["errors"]) == []
+
+
+def test_protective_stop_mid_stream(tmp_path: Path) -> None:
+    """A step beyond the joint speed limit: ur_rtde sees the protective stop and the arm stands still."""
+    cfg = emulator_sim_config("ur5-cb3")
+    q_cmd = _command(60)
+    q_cmd[30:] += np.array([0.0, 0.0, 0.0, 0.0, 0.0, 0.5])  # a 0.5 rad jump of wrist 3
+    with UR5Sim(cfg) as sim:
+        expected = sim.execute(q_cmd, np.zeros_like(q_cmd), START)
+    assert expected.stop is not None and expected.stop.reason == "joint speed limit"
+    # execute's joint loop takes its gains from the target up to the stop.
+    gain_path = servo_target(q_cmd, START, cfg)[: expected.stop.step + 1]
+    with start_ur_emulator(tmp_path, start_q=START, servo_gain_path=gain_path) as emu:
+        receive = rtde_receive.RTDEReceiveInterface(emu.host)
+        control = rtde_control.RTDEControlInterface(emu.host)
+        try:
+            sent = _stream(control, q_cmd)
+            assert receive.isProtectiveStopped() and receive.getSafetyMode() == 3
+            assert not control.isProgramRunning()  # the program is paused
+            assert sent[: expected.stop.step - 1] == [True] * (expected.stop.step - 1)
+            assert not sent[-1]  # ur_rtde refuses to stream into a stopped arm
+            q_stop = receive.getActualQ()
+            time.sleep(0.1)
+            assert receive.getActualQ() == q_stop and receive.getActualQd() == [0.0] * 6
+        finally:
+            control.disconnect()
+            receive.disconnect()
+        log = emu.stop()
+    rows = _servo_rows(log)
+    # The arm executed what the profile executes, up to the same stop step, and stood there.
+    assert len(rows) == expected.stop.step
+    assert np.array_equal(log["q"][rows], expected.q[1 : expected.stop.step + 1])
+    after = np.flatnonzero(log["safety_mode"] == 3)
+    assert after[0] == rows[-1] and np.all(log["q"][after] == log["q"][rows[-1]])
+    assert any("protective stop: joint speed limit" in e for e in log["errors"])
+
+
+_CLIENT = textwrap.dedent("""
+    import sys, numpy as np, rtde_control
+    control = rtde_control.RTDEControlInterface(sys.argv[1])
+    q = np.array([float(v) for v in sys.argv[2:8]])
+    print("streaming", flush=True)
+    for k in range(100000):
+        t0 = control.initPeriod()
+        control.servoJ((q + 0.2 * np.sin(k * 0.008)).tolist(), 0.5, 0.5, 0.008, 0.03, 2000)
+        control.waitPeriod(t0)
+""")
+
+
+def test_dropped_connection_mid_stream(tmp_path: Path) -> None:
+    """A client killed mid-stream: the emulator stops the arm, and a new client can connect and move."""
+    with start_ur_emulator(tmp_path, start_q=START) as emu:
+        receive = rtde_receive.RTDEReceiveInterface(emu.host)
+        client = subprocess.Popen([sys.executable, "-c", _CLIENT, emu.host, *map(repr, START.tolist())],
+                                  stdout=subprocess.PIPE, text=True)
+        try:
+            assert client.stdout is not None and client.stdout.readline().strip() == "streaming"
+            deadline = time.monotonic() + 10
+            while max(abs(v) for v in receive.getActualQd()) < 0.05:
+                assert time.monotonic() < deadline, "the arm never moved"
+                time.sleep(0.01)
+            client.send_signal(signal.SIGKILL)
+            client.wait(timeout=10)
+            deadline = time.monotonic() + 5
+            while receive.getActualQd() != [0.0] * 6:
+                assert time.monotonic() < deadline, "the arm did not stop after the client was lost"
+                time.sleep(0.01)
+            assert not receive.isProtectiveStopped()
+            control = rtde_control.RTDEControlInterface(emu.host)
+            try:
+                assert control.moveJ(START.tolist(), 1.0, 1.4)
+                assert receive.getActualQ() == START.tolist()
+            finally:
+                control.stopScript()
+                control.disconnect()
+        finally:
+            if client.poll() is None:
+                client.kill()
+                client.wait()
+            receive.disconnect()
+        log = emu.stop()
+    assert any("disconnected: the servo stream is stopped" in e for e in log["errors"])
