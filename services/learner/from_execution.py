@@ -38,7 +38,14 @@ from skillbus.errors import UsageError
 from skillbus.learn.ilc import ILC
 from skillbus.learn.loop import InProcessEvaluator, LearnResult, imitate
 from skillbus.learn.rollout import commanded_trajectory
-from skillbus.runs.execution import ExecutionError, executed_on_grid, execution_problems, read_execution
+from skillbus.robot.sim import servo_target
+from skillbus.runs.execution import (
+    ExecutionError,
+    executed_on_grid,
+    execution_problems,
+    read_execution,
+    start_offset,
+)
 from skillbus.runs.export.text import safe
 from skillbus.runs.folder import RunFolder, RunFolderError
 from skillbus.task.costs import PART_NAMES, CostResult, via_point_cost
@@ -118,15 +125,19 @@ def step_from_execution(recording: str | Path, out: str | Path | None = None, ru
     if not np.array_equal(weights, arrays["weights"]):
         raise ExecutionError(f"{parent.path}: the checkpoint's policy is not the run's final weights; "
                              "the folder is inconsistent")
-    # 2. What the arm did, on the control grid, costed as a roll-out.
-    q, qd = executed_on_grid(rec, task.time_grid())
+    # 2. What the arm did, on the control grid, costed as a roll-out; the recording's start
+    #    lined up with the controller's target for this command (a stale first timestamp).
+    q_cmd = commanded_trajectory(task, weights)[0]
+    offset = start_offset(rec, servo_target(q_cmd, q_cmd[0], task.sim), task.time_grid())
+    q, qd = executed_on_grid(rec, task.time_grid() + offset)
     cost = executed_cost(task, weights, q, qd)
     # 3. The ILC update (Learner.tell), as the live loop makes it.
     new_weights = learner.tell(cost.per_step[None, :], cost.via_point_error[None],
                                worst_errors=np.array([cost.max_via_point_error]))
     # 4. The new policy's simulated evaluation, and the new run folder.
     final = InProcessEvaluator().evaluate(task, new_weights[None, :], keep_execution=True)[0]
-    return _write_run(parent, meta, arrays, checkpoint, task, demos, promp, Path(recording), rec.header, cost,
+    header = {**rec.header, "start_offset": offset}
+    return _write_run(parent, meta, arrays, checkpoint, task, demos, promp, Path(recording), header, cost,
                       learner, final, out)
 
 
@@ -157,6 +168,8 @@ def _write_run(parent, meta, arrays, checkpoint, task, demos, promp, recording, 
             "lookahead": float(header["lookahead"]),
             "gain": float(header["gain"]),
             "skill_start": float(header["skill_start"]),
+            # s added to skill_start to line the recorded target up with the command's (a stale first stamp)
+            "start_offset": float(header["start_offset"]),
             "cost": cost.total,
             "parts": cost.parts,
             "via_point_error": cost.max_via_point_error,

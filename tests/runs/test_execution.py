@@ -4,14 +4,12 @@ Two short ILC runs are learned once for the module on the ur5-cb3 profile, of 1 
 updates (seconds each). A "recording" of the 1-update run's final policy is made with
 skillbus's own UR profile (its roll-out's actual motion, written in the recording format)
 and stepped from: the step must be the 2-update run's second update, bit for bit. The
-exported ur-rtde script itself writes a recording, against a stand-in for ur_rtde that
-implements the calls the script makes (tests/runs/fake_ur_rtde).
+exported ur-rtde script itself writes a recording, driving the real ur_rtde against the
+UR controller emulator (skillbus.testing.ur_emulator), the ur5-cb3 profile behind it.
 """
 
 from __future__ import annotations
 
-import json
-import os
 import re
 import subprocess
 import sys
@@ -40,7 +38,6 @@ from skillbus.task.costs import interpolate_state
 from skillbus.task.spec import load_task
 
 ROOT = Path(__file__).resolve().parents[2]
-FAKE = Path(__file__).parent / "fake_ur_rtde"
 START = 1234.504  # s, a controller timestamp: the skill's t = 0 in the recordings
 
 
@@ -225,7 +222,10 @@ def test_a_recording_cut_while_written_and_lost_samples_are_refused(runs, tmp_pa
 
 
 # ---------------------------------------------------------------- the script records
+@pytest.mark.processes
 def test_the_exported_script_records_its_execution_and_the_step_reads_it(runs, tmp_path):
+    from skillbus.testing.ur_emulator import start_ur_emulator
+
     run1, _ = runs
     script = tmp_path / "skill.py"
     assert main(["export", str(run1), "--format", "ur-rtde", "--out", str(script)]) == 0
@@ -235,21 +235,24 @@ def test_the_exported_script_records_its_execution_and_the_step_reads_it(runs, t
     line = next(x for x in dry.stdout.splitlines() if x.startswith("recording: would be written to "))
     assert str(tmp_path / "skill.execution-") in line and not list(tmp_path.glob("*.csv"))
     rec = tmp_path / "exec.csv"
-    env = {**os.environ, "PYTHONPATH": str(FAKE)}
-    proc = subprocess.run([sys.executable, str(script), "--robot-ip", "127.0.0.1", "--yes", "--record", str(rec)],
-                          cwd=tmp_path, capture_output=True, text=True, timeout=60, env=env)
-    assert proc.returncode == 0, proc.stderr
-    assert f"recording: 407 samples written to {rec}" in proc.stdout
-    got = read_execution(rec)
     task, _ = run_task(run1)
+    with start_ur_emulator(tmp_path / "emulator", profile="ur5-cb3") as emu:  # the real ur_rtde, unchanged
+        proc = subprocess.run([sys.executable, str(script), "--robot-ip", emu.host, "--yes", "--record", str(rec)],
+                              cwd=tmp_path, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    assert re.search(rf"recording: \d+ samples written to {re.escape(str(rec))}", proc.stdout), proc.stdout
+    got = read_execution(rec)
     assert got.header["task_digest"] == task.digest() and got.header["run"] == run1.name
-    assert got.header["outcome"] == "completed" and got.header["streamed"] == "376"
-    calls = json.loads((tmp_path / "fake_ur_rtde_calls.json").read_text())
-    assert calls["receive"] == ["127.0.0.1", 125.0, ["timestamp", "target_q", "actual_q", "actual_qd", "safety_mode",
-                                                     "robot_mode", "runtime_state", "speed_scaling"]]
-    # The stand-in arm is one sample behind the command: what the step reads is that motion.
-    servo = np.array(calls["servoJ"])
-    np.testing.assert_array_equal(got.actual_q[1:376], servo[:375])
+    assert got.header["outcome"] == "completed" and got.header["streamed"] == str(task.n_steps)
+    # The step below refuses any problem: a mode not normal or running, speed scaling < 1, a cut recording.
     out = tmp_path / "step"
     assert main(["learn", "--from-execution", str(rec), "--out", str(out)]) == 0
-    assert RunFolder(out).read_meta(finished=True)["updates"] == 2
+    meta = RunFolder(out).read_meta(finished=True)
+    assert meta["updates"] == 2
+    # The emulator runs the same profile: what the arm did at the via-point is what the simulated roll-out
+    # of that policy does (up to the joint-loop gains the emulator takes from the start pose, not the path),
+    # once the recording's start is lined up with the command (its first stamp is a cycle old here).
+    executed = meta["from_execution"]
+    assert executed["start_offset"] == pytest.approx(1 / task.sim.control_rate)
+    simulated = rollout(task, RunFolder(run1).read_result()["weights"]).cost.max_via_point_error
+    assert abs(executed["via_point_error"] - simulated) < 5e-4, (executed["via_point_error"], simulated)

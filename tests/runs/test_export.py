@@ -275,11 +275,11 @@ def test_ur_rtde_script_is_the_program_with_the_skill_filled_in(run_dir, tmp_pat
         fill_program(program.replace(DATA_END, ""), "doc", "DATA = 1")
 
 
-@pytest.mark.skipif(importlib.util.find_spec("rtde_control") is not None, reason="ur_rtde is installed here")
 def test_ur_rtde_script_without_ur_rtde_does_not_start(run_dir, tmp_path):
     out = tmp_path / "skill.py"
     assert export_cli(str(run_dir), "--format", "ur-rtde", "--out", str(out)) == 0
-    proc = subprocess.run([sys.executable, "-I", str(out), "--robot-ip", "127.0.0.1"], cwd=tmp_path,
+    # -S: no site-packages, so no ur_rtde (the test extra installs it): a robot PC without it.
+    proc = subprocess.run([sys.executable, "-I", "-S", str(out), "--robot-ip", "127.0.0.1"], cwd=tmp_path,
                           capture_output=True, text=True, timeout=60)
     assert proc.returncode == 2 and "ur_rtde is not installed" in proc.stderr
     proc = subprocess.run([sys.executable, "-I", str(out)], cwd=tmp_path, capture_output=True, text=True, timeout=60)

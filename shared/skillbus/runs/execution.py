@@ -42,7 +42,7 @@ from skillbus.robot.model import N_JOINTS
 
 __all__ = [
     "FORMAT", "VERSION", "COLUMNS", "HEADER_KEYS", "ExecutionError", "ExecutionRecording",
-    "read_execution", "write_execution", "execution_problems", "executed_on_grid",
+    "read_execution", "write_execution", "execution_problems", "executed_on_grid", "start_offset",
 ]
 
 FORMAT = "skillbus-execution"
@@ -295,16 +295,19 @@ def execution_problems(rec: ExecutionRecording, task_digest: str, run_name: str,
     if h["outcome"] != "completed":
         problems.append(f"{src}: the stream did not complete: {h['outcome']}")
     t = rec.skill_time
+    # The skill's span (and the cycles its start may be off by, start_offset) is judged; the
+    # settling after it is not: a program stopped once the arm rests at the last pose is fine.
+    judged = t <= duration + (START_CYCLES + 1) / control_rate + ON_GRID
     for name, values, good, names in (("safety mode", rec.safety_mode, SAFETY_NORMAL, SAFETY_MODES),
                                       ("robot mode", rec.robot_mode, ROBOT_RUNNING, ROBOT_MODES),
                                       ("runtime state", rec.runtime_state, RUNTIME_PLAYING, RUNTIME_STATES)):
-        bad = values != good
+        bad = (values != good) & judged
         if bad.any():
             i = _first(bad)
             problems.append(f"{src}: {name} {values[i]} ({names.get(int(values[i]), 'unknown')}) at t = {t[i]:.3f} s "
                             f"of the skill (sample {i}), expected {good} ({names[good]}) throughout: the execution "
                             "was stopped or interrupted")
-    slow = rec.speed_scaling < FULL_SPEED
+    slow = (rec.speed_scaling < FULL_SPEED) & judged
     if slow.any():
         i = _first(slow)
         problems.append(f"{src}: speed scaling {rec.speed_scaling[i]:.3g} at t = {t[i]:.3f} s of the skill (sample {i}),"
@@ -330,6 +333,38 @@ def execution_problems(rec: ExecutionRecording, task_digest: str, run_name: str,
                         f"({gaps[i] * control_rate:.1f} periods at {control_rate:g} Hz), expected at most "
                         f"{MAX_GAP_PERIODS:g}: samples were lost")
     return problems
+
+
+#: Control cycles by which a recording's start may be off (:func:`start_offset`).
+START_CYCLES = 3
+
+
+def start_offset(rec: ExecutionRecording, expected_target: np.ndarray, t_grid: np.ndarray,
+                 max_cycles: int = START_CYCLES) -> float:
+    """Seconds to add to ``skill_start`` so that the recorded target_q lines up with
+    ``expected_target``, the controller's target for the exported command on ``t_grid``.
+
+    ``skill_start`` is the timestamp ur_rtde's receive interface held just after the first
+    servoJ, which may be a controller cycle old. The offset is the whole number of control
+    cycles, within +-``max_cycles``, of least squared difference between the two targets
+    over the grid's interior; 0 on a tie (a recording stamped exactly keeps its times).
+    """
+    t_grid = np.asarray(t_grid, dtype=float)
+    dt = float(t_grid[1] - t_grid[0])
+    inner = t_grid[max_cycles: len(t_grid) - max_cycles]
+    expected = np.asarray(expected_target, dtype=float)[max_cycles: len(t_grid) - max_cycles]
+    t = rec.skill_time
+    keep = np.concatenate([[True], np.diff(rec.timestamp) > 0])
+    best = (np.inf, 0)
+    for shift in sorted(range(-max_cycles, max_cycles + 1), key=abs):
+        times = inner + shift * dt
+        if times[0] < t[keep][0] - ON_GRID or times[-1] > t[keep][-1] + ON_GRID:
+            continue
+        got = np.column_stack([np.interp(times, t[keep], rec.target_q[keep][:, j]) for j in range(N_JOINTS)])
+        error = float(np.sum((got - expected) ** 2))
+        if error < best[0]:
+            best = (error, shift)
+    return best[1] * dt
 
 
 def executed_on_grid(rec: ExecutionRecording, t_grid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

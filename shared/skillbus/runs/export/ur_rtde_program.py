@@ -47,6 +47,8 @@ TRAJECTORY = (
 )
 # skillbus export: to here
 
+#: s the recorder runs, the arm at rest at the first pose, before the first servoJ.
+RECORD_LEAD = 0.1
 #: s of RTDE samples recorded after the last servoJ: the arm settling at the last pose.
 SETTLE = 0.25
 #: ur_rtde's RTDEReceiveInterface variables, and the recording's columns (RTDE's names).
@@ -119,7 +121,7 @@ def main(argv=None):
             print("servoJ(%s, 0.0, 0.0, %r, %r, %r)" % (fmt(q), dt, LOOKAHEAD, GAIN))
         print("servoStop(%r)" % STOP_DECELERATION)
         print("stopScript()")
-        print("recording: would be written to %s (an RTDE sample per servoJ, and %g s after the last)"
+        print("recording: would be written to %s (every RTDE package from the first servoJ to %g s after the last)"
               % (record, SETTLE))
         print("dry run: nothing was sent")
         return 0
@@ -130,8 +132,9 @@ def main(argv=None):
         print("ur_rtde is not installed: pip install ur_rtde (or run with --dry-run)", file=sys.stderr)
         return 2
     rtde_r = RTDEReceiveInterface(args.robot_ip, RATE, RECORD_VARIABLES)
-    rows = []
-    run = {"outcome": "not started", "streamed": 0}
+    rtde_file = record + ".rtde.csv"  # ur_rtde's recording, turned into the execution recording at the end
+    recording = [False]
+    run = {"outcome": "not started", "streamed": 0, "start": None}
     rtde_c = RTDEControlInterface(args.robot_ip, RATE)
     try:
         if not args.yes:
@@ -146,6 +149,12 @@ def main(argv=None):
             run["outcome"] = "moveJ to the first pose failed"
             return 3
         run["outcome"] = "interrupted during the stream"
+        # ur_rtde's own recorder keeps every RTDE package (one per controller cycle), which
+        # sampling after each servoJ cannot: the receive interface's latest package may be
+        # the previous cycle's, or two cycles back.
+        rtde_r.startFileRecording(rtde_file, RECORD_VARIABLES)
+        recording[0] = True
+        time.sleep(RECORD_LEAD)  # the recorder runs (and the arm rests at the first pose) before the stream
         for k, q in enumerate(TRAJECTORY):
             t_start = rtde_c.initPeriod()
             if not rtde_c.servoJ(list(q), 0.0, 0.0, dt, LOOKAHEAD, GAIN):
@@ -153,13 +162,13 @@ def main(argv=None):
                 print("servoJ refused at sample %d (t = %.3f s): the controller stopped the program "
                       "(protective stop? see the teach pendant)" % (k, k * dt), file=sys.stderr)
                 return 3
+            if k == 0:
+                run["start"] = rtde_r.getTimestamp()  # the skill's t = 0 (within a controller cycle)
             run["streamed"] = k + 1
-            rows.append(rtde_sample(rtde_r))  # row 0: the skill's t = 0
             rtde_c.waitPeriod(t_start)
         run["outcome"] = "interrupted while settling"
         for _ in range(int(round(SETTLE * RATE))):
             t_start = rtde_c.initPeriod()
-            rows.append(rtde_sample(rtde_r))
             rtde_c.waitPeriod(t_start)
         run["outcome"] = "completed"
         print("done: %d samples streamed" % len(TRAJECTORY))
@@ -170,10 +179,15 @@ def main(argv=None):
         except TypeError:  # ur_rtde before 1.5: servoStop() has no deceleration
             rtde_c.servoStop()
         rtde_c.stopScript()
+        if recording[0]:
+            rtde_r.stopFileRecording()
         rtde_r.disconnect()
+        rows = recorded_rows(rtde_file, run["start"]) if recording[0] else []
         if rows:
             write_recording(record, rows, run["outcome"], run["streamed"])
             print("recording: %d samples written to %s" % (len(rows), record))
+        if os.path.exists(rtde_file):
+            os.remove(rtde_file)
 
 
 def default_record_path():
@@ -183,11 +197,21 @@ def default_record_path():
     return "%s.execution-%s.csv" % (stem, time.strftime("%Y%m%d-%H%M%S"))
 
 
-def rtde_sample(rtde_r):
-    """One row of the recording: RECORD_COLUMNS of the latest RTDE package."""
-    return ([rtde_r.getTimestamp()] + list(rtde_r.getTargetQ()) + list(rtde_r.getActualQ())
-            + list(rtde_r.getActualQd()) + [rtde_r.getSafetyMode(), rtde_r.getRobotMode(), rtde_r.getRuntimeState(),
-                                            rtde_r.getSpeedScaling()])
+def recorded_rows(path, start):
+    """RECORD_COLUMNS of each package ur_rtde recorded in ``path``, from the skill's start on."""
+    if start is None or not os.path.exists(path):
+        return []
+    rows = []
+    with open(path) as f:
+        names = f.readline().strip().split(",")
+        order = [names.index(c) for c in RECORD_COLUMNS]
+        for line in f:
+            fields = line.strip().split(",")
+            if len(fields) == len(names):
+                row = [float(fields[i]) for i in order]
+                if row[0] >= start - 1e-6:
+                    rows.append(row)
+    return rows
 
 
 def write_recording(path, rows, outcome, streamed):
