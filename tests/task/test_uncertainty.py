@@ -244,3 +244,17 @@ def test_ensemble_ilc_beats_nominal_ilc_on_held_out_arms():
 
     nominal_worst, robust_worst = worst(nominal.weights), worst(robust.weights)
     assert robust_worst < 0.8 * nominal_worst, (robust_worst, nominal_worst)
+
+
+@pytest.mark.parametrize("algorithm", ["pi2", "bayes-pi2", "cma-es", "pibb"])
+def test_every_learner_learns_the_ensemble_objective(algorithm):
+    from skillbus.learn.loop import learn
+
+    task = parse_task(BASE.replace("n_rollouts = 10", "n_rollouts = 3") + "[uncertainty]\narms = 2\nseed = 6\n"
+                      "objective = \"cvar\"\nalpha = 0.5\nservo_lag = [-2.0, 2.0]\n", profile="ur5-cb3")
+    a = learn(task, algorithm, 0, max_updates=1)
+    assert len(a.final.arms) == 2 and a.curve[-1]["rollouts"] == 3  # candidates; each rolled out on both arms
+    # The curve's cost is the objective's: the worst-ranked of the two arms (cvar with alpha 0.5 of 2).
+    assert a.final.cost.total == a.final.arms[rank(task, a.final.arms)[0]].cost.total
+    b = learn(task, algorithm, 0, max_updates=1)
+    assert np.array_equal(a.weights, b.weights)
