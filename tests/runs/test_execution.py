@@ -223,7 +223,7 @@ def test_a_recording_cut_while_written_and_lost_samples_are_refused(runs, tmp_pa
 
 # ---------------------------------------------------------------- the script records
 @pytest.mark.processes
-def test_the_exported_script_records_its_execution_and_the_step_reads_it(runs, tmp_path):
+def test_the_exported_script_records_its_execution_and_the_step_reads_it(runs, tmp_path, capsys):
     from skillbus.testing.ur_emulator import start_ur_emulator
 
     run1, _ = runs
@@ -234,19 +234,28 @@ def test_the_exported_script_records_its_execution_and_the_step_reads_it(runs, t
     assert dry.returncode == 0, dry.stderr
     line = next(x for x in dry.stdout.splitlines() if x.startswith("recording: would be written to "))
     assert str(tmp_path / "skill.execution-") in line and not list(tmp_path.glob("*.csv"))
-    rec = tmp_path / "exec.csv"
     task, _ = run_task(run1)
-    with start_ur_emulator(tmp_path / "emulator", profile="ur5-cb3") as emu:  # the real ur_rtde, unchanged
-        proc = subprocess.run([sys.executable, str(script), "--robot-ip", emu.host, "--yes", "--record", str(rec)],
-                              cwd=tmp_path, capture_output=True, text=True, timeout=120)
-    assert proc.returncode == 0, proc.stdout + proc.stderr
-    assert re.search(rf"recording: \d+ samples written to {re.escape(str(rec))}", proc.stdout), proc.stdout
-    got = read_execution(rec)
-    assert got.header["task_digest"] == task.digest() and got.header["run"] == run1.name
-    assert got.header["outcome"] == "completed" and got.header["streamed"] == str(task.n_steps)
-    # The step below refuses any problem: a mode not normal or running, speed scaling < 1, a cut recording.
-    out = tmp_path / "step"
-    assert main(["learn", "--from-execution", str(rec), "--out", str(out)]) == 0
+    # ur_rtde's recorder keeps only the newest of the packages that wait in its socket, so a
+    # client starved of CPU (the rest of the suite on both cores) loses some: the step must
+    # then refuse the recording for exactly that, and the execution is made again (3 tries).
+    for attempt in range(3):
+        rec, out = tmp_path / f"exec{attempt}.csv", tmp_path / f"step{attempt}"
+        with start_ur_emulator(tmp_path / f"emulator{attempt}", profile="ur5-cb3") as emu:  # the real ur_rtde
+            proc = subprocess.run([sys.executable, str(script), "--robot-ip", emu.host, "--yes", "--record",
+                                   str(rec)], cwd=tmp_path, capture_output=True, text=True, timeout=120)
+        assert proc.returncode == 0, proc.stdout + proc.stderr
+        assert re.search(rf"recording: \d+ samples written to {re.escape(str(rec))}", proc.stdout), proc.stdout
+        got = read_execution(rec)
+        assert got.header["task_digest"] == task.digest() and got.header["run"] == run1.name
+        assert got.header["outcome"] == "completed" and got.header["streamed"] == str(task.n_steps)
+        # The step refuses any problem: a mode not normal or running, speed scaling < 1, a cut recording.
+        if main(["learn", "--from-execution", str(rec), "--out", str(out)]) == 0:
+            break
+        gaps = np.diff(got.timestamp[got.skill_time <= task.skill.duration + 0.05])
+        assert gaps.max() > 2.5 / task.sim.control_rate, "refused, but no samples were lost"
+        assert "samples were lost" in capsys.readouterr().err
+    else:
+        pytest.fail("three executions in a row lost RTDE packages")
     meta = RunFolder(out).read_meta(finished=True)
     assert meta["updates"] == 2
     # The emulator runs the same profile: what the arm did at the via-point is what the simulated roll-out

@@ -79,7 +79,8 @@ class _ReplayedLearner:
         self._pending = self._sample()
         return self._pending.copy()
 
-    def tell(self, per_step_costs: np.ndarray, via_point_errors: np.ndarray | None = None) -> np.ndarray:
+    def tell(self, per_step_costs: np.ndarray, via_point_errors: np.ndarray | None = None,
+             worst_errors: np.ndarray | None = None) -> np.ndarray:
         """Update from the costs of the batch of the last ``ask()``.
 
         Parameters
@@ -87,6 +88,8 @@ class _ReplayedLearner:
         per_step_costs : array, shape (K, n_steps)
             Summed per roll-out into its total cost J_k.
         via_point_errors : array, shape (K, n_via_points, n_joints), optional
+            Unused (part of the learners' common contract).
+        worst_errors : array, shape (K,), optional
             Unused (part of the learners' common contract).
 
         Returns

@@ -40,7 +40,8 @@ class Conditioning:
         self.weights = np.array(state["weights"], dtype=float)
         self.n_updates = int(state["n_updates"])
 
-    def tell(self, per_step_costs: np.ndarray, via_point_errors: np.ndarray | None = None) -> np.ndarray:
+    def tell(self, per_step_costs: np.ndarray, via_point_errors: np.ndarray | None = None,
+             worst_errors: np.ndarray | None = None) -> np.ndarray:
         self.weights = self.promp.condition(self.via_points).mean.copy()
         self.n_updates = 1
         return self.weights.copy()

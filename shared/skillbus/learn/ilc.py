@@ -102,8 +102,6 @@ class ILC:
 
     name = "ilc"
     overlap_evaluation = False
-    #: tell() takes the worst arm's error of each roll-out (learn.loop passes it).
-    uses_worst_errors = True
 
     def __init__(
         self,
@@ -300,16 +298,22 @@ def _ilc_prior(promp: ProMP, via_points: Sequence[ViaPoint], prior: str):
     return cov, H, noise
 
 
-def _ilc_conditioning(promp: ProMP, via_points: Sequence[ViaPoint], prior: str):
+def _ilc_conditioning(promp: ProMP, via_points: Sequence[ViaPoint], prior: str, velocity_rows=None):
     """(mean, G, held) with policy(y*) = mean + G @ concat(y*, held): Eq. 15 as a linear map.
 
     The observations are the via-points' positions (targets y*, their std) and, for the
     "min-acceleration" prior, the start and goal positions and velocities of the
     imitation mean (``held``, std 1e-6), so that the correction leaves the ends alone.
+    ``velocity_rows`` (H_v, std): further observations after those, whose targets the
+    caller appends to y (the passage-speed search's velocities at the via-points).
     """
     mean = np.asarray(promp.mean, dtype=float)
     cov, H, noise = _ilc_prior(promp, via_points, prior)
     held = H[:, len(via_points) * promp.n_joints :].T @ mean
+    if velocity_rows is not None:
+        Hv, std = velocity_rows
+        H = np.hstack([H, Hv])
+        noise = noise + [np.full(promp.n_joints, std**2)] * (Hv.shape[1] // promp.n_joints)
     S = np.diag(np.concatenate(noise)) + H.T @ cov @ H
     gain = np.linalg.solve(S, (cov @ H).T).T  # Sigma H S^-1
     # policy(y) = mean + gain (y - H^T mean) = (mean - gain H^T mean) + gain y
@@ -324,19 +328,10 @@ def _passage_conditioning(promp: ProMP, via_points: Sequence[ViaPoint], prior: s
     """(mean, G, held, velocity): :func:`_ilc_conditioning` with the velocity at each
     via-point observed as well, policy(y*, s) = mean + G @ concat(y*, held, s * velocity),
     ``velocity`` that of the weights ``nominal`` at the via-points (stacked per via-point, per joint)."""
-    n_joints = promp.n_joints
-    times = np.array([v.time for v in via_points])
-    phi1 = promp.basis(times, 1)
-    Hv = np.hstack([block_basis(row, n_joints) for row in phi1])
-    velocity = Hv.T @ np.asarray(nominal, dtype=float)
-    cov, H, noise = _ilc_prior(promp, via_points, prior)
-    prior_mean = np.asarray(promp.mean, dtype=float)
-    held = H[:, len(via_points) * n_joints :].T @ prior_mean  # the ends, as without the velocities
-    H = np.hstack([H, Hv])
-    noise = noise + [np.full(n_joints, PASSAGE_VELOCITY_STD**2)] * len(via_points)
-    S = np.diag(np.concatenate(noise)) + H.T @ cov @ H
-    gain = np.linalg.solve(S, (cov @ H).T).T
-    return prior_mean - gain @ (H.T @ prior_mean), gain, held, velocity
+    phi1 = promp.basis(np.array([v.time for v in via_points]), 1)
+    Hv = np.hstack([block_basis(row, promp.n_joints) for row in phi1])
+    mean, gain, held = _ilc_conditioning(promp, via_points, prior, (Hv, PASSAGE_VELOCITY_STD))
+    return mean, gain, held, Hv.T @ np.asarray(nominal, dtype=float)
 
 
 def promp_prior_scale(promp: ProMP) -> float:

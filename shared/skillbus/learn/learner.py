@@ -88,9 +88,12 @@ class Learner(Protocol):
         """Weights of this update's roll-outs, shape (K, n_weights); raises if one is pending."""
         ...
 
-    def tell(self, per_step_costs: np.ndarray, via_point_errors: np.ndarray | None = None) -> np.ndarray:
+    def tell(self, per_step_costs: np.ndarray, via_point_errors: np.ndarray | None = None,
+             worst_errors: np.ndarray | None = None) -> np.ndarray:
         """Costs (K, n_steps) and via-point errors (K, n_via_points, n_joints) of the
-        pending batch, executed minus desired; returns the new weights, shape (n_weights,)."""
+        pending batch, executed minus desired, and each roll-out's largest absolute
+        via-point error (K,) (on an ensemble, its worst arm's; ILC's passage-speed search
+        reads it); returns the new weights, shape (n_weights,)."""
         ...
 
     def state(self) -> dict:

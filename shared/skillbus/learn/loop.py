@@ -357,11 +357,8 @@ def learn(
         via_errors = np.array([r.cost.via_point_error for r in results]).reshape(
             len(results), len(task.via_points), len(task.skill.start))
         sigma_used = learner.sigma
-        if getattr(learner, "uses_worst_errors", False):  # ILC's passage-speed search (an ensemble's worst arm)
-            worst = np.array([r.cost.max_via_point_error for r in results])
-            weights = learner.tell(costs, via_errors, worst_errors=worst)
-        else:
-            weights = learner.tell(costs, via_errors)
+        worst = np.array([r.cost.max_via_point_error for r in results])  # an ensemble's worst arm
+        weights = learner.tell(costs, via_errors, worst_errors=worst)
         pending = _Policy(learner.n_updates, weights, learner.state(), rollouts, sigma_used, batch, results)
     if algorithm == "conditioning":
         stop_reason = "one_shot"

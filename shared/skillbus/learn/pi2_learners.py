@@ -128,14 +128,17 @@ class PI2:
         self._eps = self._exploration()
         return self._base[None, :] + self._eps
 
-    def tell(self, per_step_costs: np.ndarray, via_point_errors: np.ndarray | None = None) -> np.ndarray:
+    def tell(self, per_step_costs: np.ndarray, via_point_errors: np.ndarray | None = None,
+             worst_errors: np.ndarray | None = None) -> np.ndarray:
         """Update from the costs of the batch of the last ``ask()``.
 
         Parameters
         ----------
         per_step_costs : array, shape (K, n_steps)
         via_point_errors : array, shape (K, n_via_points, n_joints), optional
-            Unused by PI2 (part of the learners' common contract).
+            Unused by PI2; Bayesian-PI2's ``bayes_target = "executed"`` reads it.
+        worst_errors : array, shape (K,), optional
+            Unused (part of the learners' common contract).
 
         Returns
         -------
