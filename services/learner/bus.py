@@ -117,6 +117,9 @@ LOG_EVERY = 10.0
 LOG_FIRST = 3
 #: Seconds a batch waits, quietly, for the classes of live workers that sent no credit yet.
 ANNOUNCE_WAIT = 2.0
+#: Seconds without a dispatch pass after which the evaluate loop runs one for time alone
+#: (backups, stale jobs); the loop wakes at least this often while a batch runs.
+TICK_INTERVAL = 0.2
 
 
 class _Tally:
@@ -427,7 +430,11 @@ class BusEvaluator:
         warned = False
         while not self.dispatcher.done:
             now = time.monotonic()
-            self._apply(self.dispatcher.handle(Tick(), now))
+            deadline = self.dispatcher.next_deadline()
+            if (deadline is not None and deadline <= now) or now - self.dispatcher.last_pass >= TICK_INTERVAL:
+                # Every result, token and new capacity already ran a dispatch pass: a pass for
+                # time alone is due only when a deadline is, or after a quiet TICK_INTERVAL.
+                self._apply(self.dispatcher.handle(Tick(), now))
             if self.dispatcher.outstanding and not self.dispatcher.usable():
                 other = self.dispatcher.incompatible()
                 if waiting_since is None:
@@ -465,7 +472,7 @@ class BusEvaluator:
                 self.publish_status()
                 self._tally.flush()
             deadline = self.dispatcher.next_deadline()
-            timeout = 0.2 if deadline is None else min(0.2, max(0.0, deadline - now))
+            timeout = TICK_INTERVAL if deadline is None else min(TICK_INTERVAL, max(0.0, deadline - now))
             try:
                 item = self.inbox.get(timeout=timeout)
             except queue.Empty:

@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import math
 import multiprocessing
 import os
 import queue
@@ -167,6 +168,7 @@ class _Worker:
     def serve(self) -> None:
         inbox: queue.Queue = queue.Queue()
         self.numeric_class = numeric_class()  # announced in every credit (skillbus.fpenv)
+        self._credited = -math.inf  # when the last credit was put (time.monotonic())
         # Each job is stamped with its arrival, for the time it waits here (Result.held_seconds);
         # Zenoh's thread only enqueues, this thread handles (blocking on the queue).
         try:
@@ -195,7 +197,11 @@ class _Worker:
                     if len(data) >= LARGE_MESSAGE_BYTES:  # no ordinary job is: a flood, or an attack
                         del data
                         release_memory()
-                    self._credit(inbox)
+                    if time.monotonic() - self._credited >= self.cfg.credit_interval:
+                        # While busy, a credit every interval rather than after every job: the
+                        # learners count their own jobs in flight, so a credit after each job told
+                        # them nothing new and cost a message through the router per job.
+                        self._credit(inbox)
         finally:
             if self.viz is not None:
                 self.viz.close()
@@ -205,6 +211,7 @@ class _Worker:
         # Capacity and load; the learners count their own jobs in flight (skillbus.bus.dispatch).
         credit = Credit(self.worker_id, self.cfg.slots, inbox.qsize(), self.served, self.numeric_class)
         put(self.session, self.role.credit(self.worker_id), encode(credit))
+        self._credited = time.monotonic()
 
     @property
     def served(self) -> int:

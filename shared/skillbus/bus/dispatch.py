@@ -740,6 +740,11 @@ class Dispatcher:
     def next_deadline(self) -> float | None:
         return min(self._deadline.values(), default=None)
 
+    @property
+    def last_pass(self) -> float:
+        """When the last dispatch pass ran (its ``now``; 0 before the first)."""
+        return self._last_now
+
     # -------------------------------------------------------------- results
     def on_result(self, worker: str, batch: int, index: int, attempt: int, ok: bool, error: str,
                   fingerprint: str, result: Any, now: float, rollout_seconds: float = 0.0,
