@@ -94,11 +94,39 @@ def test_the_ensemble_drawn_is_identical_in_every_process():
     ("[uncertainty]\narms = 4\n", "declares no parameter"),
     # -30 ms through the look-ahead filter of 26.5 ms: a negative time constant.
     ("[uncertainty]\nservo_lag = [-30.0, 0.0]\n", "sim.servo_lag_per_lookahead is"),
+    # The profile's 0.4 ms minus 1 ms: a joint loop ahead of its target.
+    ("[uncertainty]\ntracking_lag = [-1.0, 1.0]\n", "sim.tracking_lag is"),
+    ("[uncertainty]\npayload_declared_error = [0.3, -0.3]\n", "an empty range"),
 ])
 def test_bad_tables_are_refused_with_what_was_expected(table, message):
     with pytest.raises(TaskError) as err:
         task_with(table)
     assert message in str(err.value), str(err.value)
+
+
+def test_the_later_parameters_keep_the_earlier_draws_and_act_as_documented():
+    """tracking_lag and payload_declared_error are drawn after the first block of columns:
+    adding them to a table leaves its other parameters' arms as they were."""
+    task = task_with()
+    extra = task_with(TABLE + "tracking_lag = [0.0, 1.5]\npayload_declared_error = [-0.2, 0.2]\n")
+    for before, after in zip(task.arms, extra.arms, strict=True):
+        assert (after.servo_lag, after.payload_mass, after.viscous_friction, after.friction_compensation) == (
+            before.servo_lag, before.payload_mass, before.viscous_friction, before.friction_compensation)
+        assert before.payload_declared_mass == task.sim.payload_declared_mass == 1.0  # fixed without the key
+        assert before.tracking_lag == task.sim.tracking_lag
+        assert 0.0 <= after.tracking_lag - task.sim.tracking_lag <= 1.5e-3
+        # The controller declares the arm's own payload, to within the error (never below 0).
+        assert after.payload_declared_mass == max(0.0, after.payload_mass + (
+            after.payload_declared_mass - after.payload_mass))
+        assert -0.2 - 1e-12 <= after.payload_declared_mass - after.payload_mass <= 0.2 + 1e-12 \
+            or after.payload_declared_mass == 0.0
+    small = task_with("[uncertainty]\npayload_mass = [0.0, 2.0]\ntracking_lag = [0.0, 1.5]\n"
+                      "payload_declared_error = [-0.2, 0.2]\n")
+    corners = small.uncertainty.corners_of(small.sim)
+    assert len(corners) == 8
+    assert {c.payload_declared_mass for c in corners} == {0.0, 0.2, 1.8, 2.2}
+    assert {round(1e3 * (c.tracking_lag - small.sim.tracking_lag), 9) for c in corners} == {0.0, 1.5}
+    assert any("payload_declared_error" in line and "drawn" in line for line in extra.uncertainty.describe(extra.sim))
 
 
 def test_the_ideal_profile_has_no_uncertainty():

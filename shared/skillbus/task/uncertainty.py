@@ -24,12 +24,19 @@ exact IEEE arithmetic everywhere).
     servo_lookahead_time = [0.03, 0.05] # s, within servoj's range
     servo_gain = [1000, 2000]           # within servoj's range
     servo_bandwidth = [20, 30]          # Hz
+    tracking_lag = [-0.3, 1.5]          # ms added to the profile's target-to-actual lag
+    payload_declared_error = [-0.2, 0.2] # kg: the payload set on the controller minus the real one
 
 Every range is ``[low, high]`` with ``low <= high``, drawn uniformly (an integer range:
 each integer equally likely). ``servo_lag`` acts through the look-ahead filter's time
 constant (``servo_lag_per_lookahead``), the part of the lag no public data pins down;
-``friction_scale`` multiplies both friction vectors. A parameter not listed keeps the
-profile's value on every arm. Only the UR profiles have these parameters.
+``friction_scale`` multiplies both friction vectors. ``tracking_lag`` is added to the
+profile's lag of the joint loop behind the controller's target (real UR5s: 0.5-2 ms,
+docs/calibration.md). Without ``payload_declared_error`` every arm's controller declares the
+profile's payload, whatever the arm carries (a payload set once and never changed); with it,
+each arm's controller declares the arm's own payload plus that error (the payload set on the
+robot, as UR's manual requires, to within what a user knows of it). A parameter not listed
+keeps the profile's value on every arm. Only the UR profiles have these parameters.
 """
 
 from __future__ import annotations
@@ -54,11 +61,15 @@ CORRECTIONS = ("mean", "minimax")
 #: The uncertain parameters, in the order of the draw's columns (a fixed order: adding a
 #: parameter to a table never changes another's draw).
 PARAMETERS = ("servo_lag", "command_delay_cycles", "payload_mass", "payload_com_z", "friction_scale",
-              "friction_compensation", "servo_lookahead_time", "servo_gain", "servo_bandwidth")
+              "friction_compensation", "servo_lookahead_time", "servo_gain", "servo_bandwidth",
+              "tracking_lag", "payload_declared_error")
+#: How many of PARAMETERS the draw's first block of columns holds; the later ones are drawn
+#: after it from the same stream, so that every table of the first ones keeps its arms.
+_FIRST_BLOCK = 9
 _INTEGER = frozenset({"command_delay_cycles"})
 _UNITS = {"servo_lag": "ms", "command_delay_cycles": "cycles", "payload_mass": "kg", "payload_com_z": "m",
           "friction_scale": "x", "friction_compensation": "", "servo_lookahead_time": "s", "servo_gain": "",
-          "servo_bandwidth": "Hz"}
+          "servo_bandwidth": "Hz", "tracking_lag": "ms", "payload_declared_error": "kg"}
 #: Absolute bounds of each parameter's range (a range outside them is refused).
 _BOUNDS = {
     "servo_lag": (-30.0, 100.0),
@@ -70,6 +81,8 @@ _BOUNDS = {
     "servo_lookahead_time": LOOKAHEAD_RANGE,
     "servo_gain": GAIN_RANGE,
     "servo_bandwidth": (1e-3, math.inf),
+    "tracking_lag": (-100.0, 100.0),
+    "payload_declared_error": (-10.0, 10.0),
 }
 MAX_ARMS = 64
 _KEYS = frozenset({"arms", "seed", "objective", "alpha", "correction", "corners", *PARAMETERS})
@@ -147,7 +160,9 @@ class Uncertainty:
         """``arms`` arms (default M) drawn with ``seed`` (default the table's) around ``nominal``."""
         n = self.arms if arms is None else arms
         rng = np.random.Generator(np.random.PCG64(self.seed if seed is None else seed))
-        u = rng.random((n, len(PARAMETERS)))
+        u = rng.random((n, _FIRST_BLOCK))
+        if any(PARAMETERS.index(name) >= _FIRST_BLOCK for name, _, _ in self.ranges):
+            u = np.hstack([u, rng.random((n, len(PARAMETERS) - _FIRST_BLOCK))])
         column = {name: i for i, name in enumerate(PARAMETERS)}
         out = []
         for row in u:
@@ -196,6 +211,10 @@ def arm_value(sim: SimConfig, nominal: SimConfig, name: str) -> float:
         return 1e3 * (sim.servo_lag - nominal.servo_lag)
     if name == "payload_com_z":
         return sim.payload_com[2]
+    if name == "tracking_lag":
+        return 1e3 * (sim.tracking_lag - nominal.tracking_lag)
+    if name == "payload_declared_error":
+        return sim.payload_declared_mass - sim.payload_mass
     if name == "friction_scale":
         i = int(np.argmax(nominal.viscous_friction))
         return sim.viscous_friction[i] / nominal.viscous_friction[i] if nominal.viscous_friction[i] else 1.0
@@ -208,6 +227,10 @@ def nominal_value(nominal: SimConfig, name: str) -> str:
         return f"lag {1e3 * nominal.servo_lag:.2f} ms"
     if name == "payload_com_z":
         return f"{nominal.payload_com[2]:g} m"
+    if name == "tracking_lag":
+        return f"lag {1e3 * nominal.tracking_lag:.2f} ms"
+    if name == "payload_declared_error":
+        return f"{nominal.payload_declared_mass - nominal.payload_mass:g} kg"
     if name == "friction_scale":
         return "1x"
     return f"{getattr(nominal, name):g}"
@@ -223,6 +246,11 @@ def arm(nominal: SimConfig, values: dict[str, float]) -> SimConfig:
         elif name == "payload_com_z":
             x, y, _ = nominal.payload_com
             changes["payload_com"] = (x, y, v)
+        elif name == "tracking_lag":
+            changes["tracking_lag"] = nominal.tracking_lag + v * 1e-3
+        elif name == "payload_declared_error":
+            mass = values.get("payload_mass", nominal.payload_mass)
+            changes["payload_declared_mass"] = max(0.0, mass + v)  # no controller takes a negative mass
         elif name == "friction_scale":
             changes["viscous_friction"] = tuple(f * v for f in nominal.viscous_friction)
             changes["coulomb_friction"] = tuple(f * v for f in nominal.coulomb_friction)
