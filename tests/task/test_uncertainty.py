@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from skillbus.errors import UsageError
 from skillbus.learn.ensemble import combine, ensemble_rollout, rank
 from skillbus.learn.rollout import rollout
 from skillbus.robot.profiles import SimConfig
@@ -272,6 +273,70 @@ def test_ensemble_ilc_beats_nominal_ilc_on_held_out_arms():
 
     nominal_worst, robust_worst = worst(nominal.weights), worst(robust.weights)
     assert robust_worst < 0.8 * nominal_worst, (robust_worst, nominal_worst)
+
+
+PER_JOINT = BASE.replace("[learner]", "[learner]\nilc_passage = \"per-joint\"\n") + ROBUST[ROBUST.index("\n[uncertainty]"):]
+
+
+def test_the_per_joint_passage_slows_only_the_joints_whose_spread_misses():
+    """ILC's per-joint rule (skillbus.learn.ilc.ILC, "Per-joint passage") on given spreads."""
+    from skillbus.learn.ilc import ILC, PASSAGE_GOAL
+    from skillbus.learn.loop import imitate, task_demos
+
+    task = parse_task(PER_JOINT, profile="ur5-cb3")
+    learner = ILC(imitate(task, task_demos(task)), task.via_points, task.time_grid(), task.learner,
+                  np.random.default_rng(0))
+    tol, goal = task.learner.tolerance, PASSAGE_GOAL * task.learner.tolerance
+    costs, errors = np.zeros((1, task.n_steps)), np.zeros((1, 1, 6))
+
+    def step(spread):
+        learner.ask()
+        learner.tell(costs, errors, via_point_spreads=np.array(spread, dtype=float).reshape(1, 1, 6))
+        return learner.joint_scales.copy()
+
+    # Joints 0-3 within the goal keep their speed; 4 is slowed as if all its spread were speed.
+    s = step([0.5 * tol, goal, 0.0, 0.1 * tol, 2 * goal, 1.5 * goal])
+    np.testing.assert_allclose(s, [1, 1, 1, 1, 0.5, 1 / 1.5])
+    # Then the secant through its two points: joint 4's spread is half speed, half not.
+    s = step([0.5 * tol, goal, 0.0, 0.1 * tol, 1.2 * goal, 1.5 * goal])
+    np.testing.assert_allclose(s[4], 0.5 - 0.2 / (0.8 / 0.5))  # slope 0.8 goal per 0.5 of scale
+    assert s[5] == 1.0 and learner.joint_frozen[5]  # slower did not shrink it: back to full speed, for good
+    # A resumed learner continues with the same passage, bit for bit.
+    again = ILC(learner.promp, task.via_points, task.time_grid(), task.learner, np.random.default_rng(0))
+    again.restore(learner.state())
+    assert np.array_equal(again.ask(), learner.ask())
+    # A tolerance of 0 gives the rule nothing to aim at.
+    with pytest.raises(UsageError, match="expected a tolerance > 0"):
+        ILC(learner.promp, task.via_points, task.time_grid(),
+            parse_task(PER_JOINT.replace("[learner]", "[learner]\ntolerance = 0.0"), profile="ur5-cb3").learner,
+            np.random.default_rng(0))
+
+
+def test_per_joint_ilc_resumes_bit_identically_and_beats_nominal_ilc_on_held_out_arms():
+    from skillbus.learn.loop import learn
+
+    task = parse_task(PER_JOINT, profile="ur5-cb3")
+    checkpoints: list[dict] = []
+    robust = learn(task, "ilc", 0, max_updates=6, on_checkpoint=checkpoints.append)
+    scales = np.array(checkpoints[-1]["learner"]["passage_joints"]["scales"])
+    assert np.all(scales <= 1.0) and np.any(scales < 1.0), scales  # the lag's spread made it slow down
+    resumed = learn(task, "ilc", 0, max_updates=6, resume=checkpoints[2])
+    assert np.array_equal(resumed.weights, robust.weights)
+    nominal = learn(parse_task(BASE, profile="ur5-cb3"), "ilc", 0, max_updates=4)
+    held = list(task.uncertainty.draw(task.sim, arms=4, seed=99)) + list(task.uncertainty.corners_of(task.sim))
+
+    def worst(weights) -> float:
+        return max(rollout(task.on_arm(a), weights).cost.max_via_point_error for a in held)
+
+    assert worst(robust.weights) < 0.8 * worst(nominal.weights)
+
+
+def test_bad_passage_modes_are_refused():
+    for extra, message in (('ilc_passage = "fast"', "expected one of: positions, uniform, per-joint"),
+                           ('ilc_passage = "uniform"', "ilc_speed_scales is empty"),
+                           ('ilc_passage = "per-joint"\nilc_speed_scales = [1.0, 0.5]', "one or the other")):
+        with pytest.raises(TaskError, match=re.escape(message)):
+            parse_task(BASE.replace("[learner]", f"[learner]\n{extra}\n"), profile="ur5-cb3")
 
 
 @pytest.mark.parametrize("algorithm", ["pi2", "bayes-pi2", "cma-es", "pibb"])

@@ -80,7 +80,7 @@ class _ReplayedLearner:
         return self._pending.copy()
 
     def tell(self, per_step_costs: np.ndarray, via_point_errors: np.ndarray | None = None,
-             worst_errors: np.ndarray | None = None) -> np.ndarray:
+             worst_errors: np.ndarray | None = None, via_point_spreads: np.ndarray | None = None) -> np.ndarray:
         """Update from the costs of the batch of the last ``ask()``.
 
         Parameters
@@ -90,6 +90,8 @@ class _ReplayedLearner:
         via_point_errors : array, shape (K, n_via_points, n_joints), optional
             Unused (part of the learners' common contract).
         worst_errors : array, shape (K,), optional
+            Unused (part of the learners' common contract).
+        via_point_spreads : array, shape (K, n_via_points, n_joints), optional
             Unused (part of the learners' common contract).
 
         Returns

@@ -41,7 +41,7 @@ class Conditioning:
         self.n_updates = int(state["n_updates"])
 
     def tell(self, per_step_costs: np.ndarray, via_point_errors: np.ndarray | None = None,
-             worst_errors: np.ndarray | None = None) -> np.ndarray:
+             worst_errors: np.ndarray | None = None, via_point_spreads: np.ndarray | None = None) -> np.ndarray:
         self.weights = self.promp.condition(self.via_points).mean.copy()
         self.n_updates = 1
         return self.weights.copy()

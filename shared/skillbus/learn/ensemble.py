@@ -12,8 +12,9 @@ ensemble's objective unchanged:
   (``worst``); a stop or a miss on one arm thus counts against the candidate;
 - the via-point error the learners see (ILC re-conditions on it) is the ensemble's
   correction: the mean error over the arms, or the middle of their range per joint
-  (``minimax``: the common shift that minimises the largest error); the curve and the
-  stop rule see the worst arm's error (:attr:`EnsembleCost.max_via_point_error`);
+  (``minimax``: the common shift that minimises the largest error), and half that range
+  per joint (``spread``, ILC's per-joint passage reads it); the curve and the stop rule
+  see the worst arm's error (:attr:`EnsembleCost.max_via_point_error`);
 - the tracking error is the largest over the arms, the stop the worst-ranked arm's, and
   a kept execution is that of the worst-ranked arm.
 
@@ -38,9 +39,12 @@ __all__ = ["EnsembleCost", "combine", "ensemble_rollout", "rank"]
 @dataclass(frozen=True)
 class EnsembleCost(CostResult):
     """The cost of a candidate over its arms: ``via_point_error`` is the ensemble's
-    correction (the module docstring), ``worst_error`` the largest absolute error of any arm."""
+    correction (the module docstring), ``worst_error`` the largest absolute error of any
+    arm, ``spread`` half the range of each joint's error over the arms, shape
+    (n_via_points, n_joints): what no common shift of the target removes."""
 
     worst_error: float = 0.0
+    spread: np.ndarray | None = None
 
     @property
     def max_via_point_error(self) -> float:
@@ -77,7 +81,8 @@ def combine(task: Task, arms: Sequence[RolloutResult]) -> RolloutResult:
     stopped = next((arms[i].stop for i in order if arms[i].stop is not None), None)
     head = arms[order[0]]
     return RolloutResult(
-        cost=EnsembleCost(per_step=per_step, parts=parts, via_point_error=correction, worst_error=worst),
+        cost=EnsembleCost(per_step=per_step, parts=parts, via_point_error=correction, worst_error=worst,
+                          spread=0.5 * (errors.max(axis=0) - errors.min(axis=0))),
         tracking_error=max(r.tracking_error for r in arms),
         execution=head.execution,
         q_commanded=head.q_commanded,

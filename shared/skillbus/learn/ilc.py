@@ -7,6 +7,7 @@ executed; the conditioning it applies is one linear map, built once.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 
 import numpy as np
@@ -85,6 +86,22 @@ class ILC:
     and stays there. So the speed is chosen by the task's tolerance and objective, not
     by hand, within ``len(scales) * ilc_steps_per_scale`` updates of search.
 
+    Per-joint passage (``ilc_passage = "per-joint"``, for tasks with an ensemble). The
+    error of joint j at a via-point spreads over the arms by about a_j + b_j |v_j|: a part
+    no speed removes (a payload the controller does not know, friction it does not
+    compensate) and the servo lag's share, b_j ~ the lag's half-range. ILC's target
+    removes the spread's middle, so the worst arm's error ends near the half-range of
+    that spread (``via_point_spreads`` of :meth:`tell`, skillbus.learn.ensemble). Each
+    joint's velocity at each via-point is conditioned to s_j times the nominal skill's,
+    s_j = 1 at first; after each update, a joint whose spread exceeds
+    ``PASSAGE_GOAL`` x the tolerance is slowed: s_j *= goal / spread the first time (as
+    if all of the spread were speed), then by the secant through its last two (s_j,
+    spread) points to the goal; a joint whose spread did not shrink when it was slowed
+    goes back to its faster scale and stays there (speed is not what limits it). Only
+    the joints that need it are slowed, each as little as the ensemble shows it needs:
+    the smoothness a slower passage costs is paid where it buys tolerance. Scales never
+    grow and stop at ``PASSAGE_MIN_SCALE``, so the search ends.
+
     The rng is unused: ILC is deterministic. ``sigma`` is 0.
 
     Parameters
@@ -128,13 +145,23 @@ class ILC:
         self.last_error: float | None = None
         self._mean, self._gain_matrix, self._held = _ilc_conditioning(promp, self.via_points, params.ilc_prior)
         self.scales = tuple(float(v) for v in params.ilc_speed_scales)
+        self.passage = params.passage
+        if self.passage == "per-joint" and not params.tolerance > 0:
+            raise UsageError("learner.ilc_passage 'per-joint' slows joints until their spread is within "
+                             "learner.tolerance, which is 0: expected a tolerance > 0 (rad)")
+        n_velocities = len(self.via_points) * promp.n_joints
+        #: Per-joint passage: each (via-point, joint)'s velocity scale, its last (scale,
+        #: spread) point (NaN before the first) and whether speed was found not to help it.
+        self.joint_scales = np.ones(n_velocities)
+        self.joint_previous = np.full((n_velocities, 2), np.nan)
+        self.joint_frozen = np.zeros(n_velocities, dtype=bool)
         #: The scale in use (an index into ``scales``), its updates so far, whether the search is over,
         #: and the (scale index, cost, targets) each scale that missed the tolerance ended with.
         self.scale_index = 0
         self.steps_at_scale = 0
         self.settled = False
         self.tried: list[tuple[int, float, list]] = []
-        if self.scales:
+        if self.passage != "positions":
             nominal = self._mean + self._gain_matrix @ np.concatenate([self.targets.reshape(-1), self._held])
             self._mean, self._gain_matrix, self._held, self._velocity = _passage_conditioning(
                 promp, self.via_points, params.ilc_prior, nominal)
@@ -158,8 +185,10 @@ class ILC:
         weights : array, shape (n_weights,)
         """
         y = np.concatenate([np.asarray(targets, dtype=float).reshape(-1), self._held])
-        if self.scales:
+        if self.passage == "uniform":
             y = np.concatenate([y, self.scales[self.scale_index] * self._velocity])
+        elif self.passage == "per-joint":
+            y = np.concatenate([y, self.joint_scales * self._velocity])
         return self._mean + self._gain_matrix @ y
 
     def ask(self) -> np.ndarray:
@@ -170,7 +199,7 @@ class ILC:
         return self._command[None, :].copy()
 
     def tell(self, per_step_costs: np.ndarray, via_point_errors: np.ndarray | None = None,
-             worst_errors: np.ndarray | None = None) -> np.ndarray:
+             worst_errors: np.ndarray | None = None, via_point_spreads: np.ndarray | None = None) -> np.ndarray:
         """Move the target against the executed via-point error.
 
         Parameters
@@ -183,6 +212,10 @@ class ILC:
         worst_errors : array, shape (1,), optional
             The roll-out's largest absolute via-point error over the arms (default:
             max|via_point_errors|); the passage-speed search reads it.
+        via_point_spreads : array, shape (1, n_via_points, n_joints), optional
+            On an ensemble, half the range of each joint's error over the arms
+            (skillbus.learn.ensemble); the per-joint passage reads it (None: no ensemble,
+            no spread, the passage stays as it is).
 
         Returns
         -------
@@ -209,9 +242,16 @@ class ILC:
             self.n_gain_halvings += 1
         self.targets = self.targets - self.gain * error  # y*_{k+1} = y*_k - L e_k
         self.last_error = size
-        if self.scales:
+        if self.passage == "uniform":
             worst = size if worst_errors is None else float(np.asarray(worst_errors, dtype=float).reshape(-1)[0])
             self._next_scale(float(costs.sum()), worst)
+        elif self.passage == "per-joint" and via_point_spreads is not None:
+            spreads = np.asarray(via_point_spreads, dtype=float)
+            if spreads.shape != expected:
+                raise ValueError(f"via_point_spreads have shape {spreads.shape}, expected {expected}")
+            if not np.all(np.isfinite(spreads)) or np.any(spreads < 0):
+                raise ValueError("via_point_spreads contain NaN, inf or negative values, expected half-ranges >= 0 (rad)")
+            self._slow_joints(spreads[0].reshape(-1))
         self._command = self.policy(self.targets)
         self.weights = self._command.copy()
         self.n_updates += 1
@@ -236,6 +276,37 @@ class ILC:
         self.gain = float(self.params.ilc_gain)  # a new scale is a new plant: the halvings start again
         self.last_error = None
 
+    def _slow_joints(self, spread: np.ndarray) -> None:
+        """The per-joint passage after an update whose spreads are ``spread`` (the class docstring)."""
+        goal = PASSAGE_GOAL * self.params.tolerance
+        changed = False
+        for k, now in enumerate(spread.tolist()):
+            s = float(self.joint_scales[k])
+            last_s, last_spread = (float(v) for v in self.joint_previous[k])
+            if self.joint_frozen[k] or now <= goal:
+                self.joint_previous[k] = (s, now)
+                continue
+            if math.isfinite(last_s) and last_s > s:  # slowed before: the secant to the goal
+                slope = (last_spread - now) / (last_s - s)
+                if not slope > 0:  # slower did not shrink it: back to the faster scale, for good
+                    self.joint_scales[k] = last_s
+                    self.joint_frozen[k] = True
+                    changed = True
+                    continue
+                new = s - (now - goal) / slope
+            else:
+                new = s * goal / now  # as if all of the spread were the speed's
+            new = max(PASSAGE_MIN_SCALE, min(new, s))
+            self.joint_previous[k] = (s, now)
+            if new < s:
+                self.joint_scales[k] = new
+                changed = True
+            else:  # at the floor already
+                self.joint_frozen[k] = True
+        if changed:  # a new passage is a new plant: the halvings start again
+            self.gain = float(self.params.ilc_gain)
+            self.last_error = None
+
     def state(self) -> dict:
         """Everything needed to continue exactly where this learner is (JSON-safe)."""
         if self._pending:
@@ -243,9 +314,14 @@ class ILC:
         state = {"weights": self.weights.tolist(), "targets": self.targets.tolist(), "gain": self.gain,
                  "n_gain_halvings": self.n_gain_halvings, "last_error": self.last_error,
                  "n_updates": self.n_updates}
-        if self.scales:
+        if self.passage == "uniform":
             state["passage"] = {"scale_index": self.scale_index, "steps_at_scale": self.steps_at_scale,
                                 "settled": self.settled, "tried": [list(t) for t in self.tried]}
+        elif self.passage == "per-joint":  # NaN is not JSON: the points before the first are None
+            state["passage_joints"] = {
+                "scales": self.joint_scales.tolist(),
+                "previous": [None if not math.isfinite(a) else [a, b] for a, b in self.joint_previous.tolist()],
+                "frozen": self.joint_frozen.tolist()}
         return state
 
     def restore(self, state: dict) -> None:
@@ -262,7 +338,16 @@ class ILC:
         self.n_gain_halvings = int(state["n_gain_halvings"])
         self.last_error = None if state["last_error"] is None else float(state["last_error"])
         self.n_updates = int(state["n_updates"])
-        if self.scales:
+        if self.passage == "per-joint":
+            joints = state["passage_joints"]
+            scales = np.array(joints["scales"], dtype=float)
+            if scales.shape != self.joint_scales.shape:
+                raise UsageError(f"checkpoint joint scales have shape {scales.shape}, expected {self.joint_scales.shape}")
+            self.joint_scales = scales
+            self.joint_previous = np.array([[math.nan, math.nan] if p is None else p for p in joints["previous"]],
+                                           dtype=float)
+            self.joint_frozen = np.array(joints["frozen"], dtype=bool)
+        if self.passage == "uniform":
             passage = state["passage"]
             self.scale_index = int(passage["scale_index"])
             self.steps_at_scale = int(passage["steps_at_scale"])
@@ -282,9 +367,11 @@ class ILC:
         self.gain = float(self.params.ilc_gain)
         self.n_gain_halvings = 0
         self.last_error = None
-        if self.scales:
+        if self.passage == "uniform":
             self.settled = True
             self.steps_at_scale = 0
+        elif self.passage == "per-joint":  # the passage is kept: no further slowing on the new plant
+            self.joint_frozen[:] = True
 
     def start_from(self, state: dict) -> None:
         """Start a run on a new plant from another run's :meth:`state`: :meth:`restore`,
@@ -344,6 +431,10 @@ def _ilc_conditioning(promp: ProMP, via_points: Sequence[ViaPoint], prior: str, 
 
 #: Std (rad/s) of the velocity observations of the passage-speed search.
 PASSAGE_VELOCITY_STD = 1e-3
+#: Per-joint passage: the spread a joint is slowed to, as a share of the tolerance (the
+#: rest is the margin for arms the ensemble does not hold), and the slowest scale.
+PASSAGE_GOAL = 0.95
+PASSAGE_MIN_SCALE = 0.05
 
 
 def _passage_conditioning(promp: ProMP, via_points: Sequence[ViaPoint], prior: str, nominal: np.ndarray):

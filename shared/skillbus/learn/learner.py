@@ -89,11 +89,13 @@ class Learner(Protocol):
         ...
 
     def tell(self, per_step_costs: np.ndarray, via_point_errors: np.ndarray | None = None,
-             worst_errors: np.ndarray | None = None) -> np.ndarray:
+             worst_errors: np.ndarray | None = None, via_point_spreads: np.ndarray | None = None) -> np.ndarray:
         """Costs (K, n_steps) and via-point errors (K, n_via_points, n_joints) of the
         pending batch, executed minus desired, and each roll-out's largest absolute
         via-point error (K,) (on an ensemble, its worst arm's; ILC's passage-speed search
-        reads it); returns the new weights, shape (n_weights,)."""
+        reads it) and, on an ensemble, half the range of each joint's error over the arms
+        (K, n_via_points, n_joints; ILC's per-joint passage reads it); returns the new
+        weights, shape (n_weights,)."""
         ...
 
     def state(self) -> dict:

@@ -306,7 +306,8 @@ def learn(
 
     def checkpoint(state: dict, rollouts: int) -> None:
         if on_checkpoint:
-            on_checkpoint({"learner": state, "curve": curve, "rollouts": rollouts,
+            # The curve so far, not the live list: a callback that keeps checkpoints keeps each as it was.
+            on_checkpoint({"learner": state, "curve": list(curve), "rollouts": rollouts,
                            "best_weights": best_weights.tolist()})
 
     if init is not None:
@@ -373,7 +374,9 @@ def learn(
             len(results), len(task.via_points), len(task.skill.start))
         sigma_used = learner.sigma
         worst = np.array([r.cost.max_via_point_error for r in results])  # an ensemble's worst arm
-        weights = learner.tell(costs, via_errors, worst_errors=worst)
+        spreads = [getattr(r.cost, "spread", None) for r in results]  # an ensemble's, per joint
+        spread = None if any(x is None for x in spreads) else np.array(spreads).reshape(via_errors.shape)
+        weights = learner.tell(costs, via_errors, worst_errors=worst, via_point_spreads=spread)
         pending = _Policy(learner.n_updates, weights, learner.state(), rollouts, sigma_used, batch, results)
     if algorithm == "conditioning":
         stop_reason = "one_shot"

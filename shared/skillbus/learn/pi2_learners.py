@@ -129,7 +129,7 @@ class PI2:
         return self._base[None, :] + self._eps
 
     def tell(self, per_step_costs: np.ndarray, via_point_errors: np.ndarray | None = None,
-             worst_errors: np.ndarray | None = None) -> np.ndarray:
+             worst_errors: np.ndarray | None = None, via_point_spreads: np.ndarray | None = None) -> np.ndarray:
         """Update from the costs of the batch of the last ``ask()``.
 
         Parameters
@@ -138,6 +138,8 @@ class PI2:
         via_point_errors : array, shape (K, n_via_points, n_joints), optional
             Unused by PI2; Bayesian-PI2's ``bayes_target = "executed"`` reads it.
         worst_errors : array, shape (K,), optional
+            Unused (part of the learners' common contract).
+        via_point_spreads : array, shape (K, n_via_points, n_joints), optional
             Unused (part of the learners' common contract).
 
         Returns

@@ -7,11 +7,13 @@ from dataclasses import asdict, dataclass, fields
 
 import numpy as np
 
-__all__ = ["ALGORITHMS", "BAYES_TARGETS", "EXPLORATIONS", "ILC_PRIORS", "LearnerParams"]
+__all__ = ["ALGORITHMS", "BAYES_TARGETS", "EXPLORATIONS", "ILC_PASSAGES", "ILC_PRIORS", "LearnerParams"]
 
 ALGORITHMS = ("bayes-pi2", "pi2", "conditioning", "ilc", "cma-es", "pibb")
 #: Priors ILC conditions from (``learner.ilc_prior``).
 ILC_PRIORS = ("min-acceleration", "promp")
+#: How ILC chooses the passage at the via-points (``learner.ilc_passage``).
+ILC_PASSAGES = ("positions", "uniform", "per-joint")
 
 #: What Bayesian-PI2's conditioning compares the via-points with (``learner.bayes_target``).
 BAYES_TARGETS = ("commanded", "executed")
@@ -97,6 +99,13 @@ class LearnerParams:
         meets ``tolerance``, else the scale of lowest cost (see :class:`~skillbus.learn.ilc.ILC`).
     ilc_steps_per_scale : int
         ILC with scales: updates spent at a scale that misses the tolerance before the next.
+    ilc_passage : {"", "positions", "uniform", "per-joint"}
+        ILC: how the passage at the via-points is chosen. "positions": positions only;
+        "uniform": the search over ``ilc_speed_scales``; "per-joint": each joint's
+        velocity at each via-point slowed from the nominal skill's until the spread of
+        that joint's error over the ensemble's arms (the part no shift of the target
+        removes) is within the tolerance (see :class:`~skillbus.learn.ilc.ILC`). ""
+        (the default): "uniform" with scales, else "positions".
     bayes_target : {"commanded", "executed"}
         Bayesian-PI2: what the conditioning of Algorithm 2, line 4 compares the via-points
         with: the current policy's commanded position (the default, as Eq. 15 reads), or
@@ -122,6 +131,7 @@ class LearnerParams:
     ilc_speed_scales: tuple[float, ...] = ()
     ilc_steps_per_scale: int = 3
     bayes_target: str = "commanded"
+    ilc_passage: str = ""
 
     def __post_init__(self) -> None:
         if not (isinstance(self.n_rollouts, int) and self.n_rollouts >= 2):
@@ -173,8 +183,20 @@ class LearnerParams:
         if not (isinstance(self.ilc_steps_per_scale, int) and 1 <= self.ilc_steps_per_scale <= 100):
             raise ValueError(f"learner.ilc_steps_per_scale is {self.ilc_steps_per_scale!r}, expected 1 to 100")
 
+        if self.ilc_passage not in ("", *ILC_PASSAGES):
+            raise ValueError(f"learner.ilc_passage is {self.ilc_passage!r}, expected one of: {', '.join(ILC_PASSAGES)}")
+        if self.ilc_passage == "uniform" and not scales:
+            raise ValueError("learner.ilc_passage is 'uniform' but ilc_speed_scales is empty: expected the scales to try")
+        if self.ilc_passage in ("positions", "per-joint") and scales:
+            raise ValueError(f"learner.ilc_passage is {self.ilc_passage!r}, which tries no scales, but "
+                             "ilc_speed_scales is set: expected one or the other")
         if self.bayes_target not in BAYES_TARGETS:
             raise ValueError(f"learner.bayes_target is {self.bayes_target!r}, expected one of: {', '.join(BAYES_TARGETS)}")
+
+    @property
+    def passage(self) -> str:
+        """ILC's passage mode, the default resolved: "positions", "uniform" or "per-joint"."""
+        return self.ilc_passage or ("uniform" if self.ilc_speed_scales else "positions")
 
     @classmethod
     def field_names(cls) -> tuple[str, ...]:
@@ -193,7 +215,7 @@ class LearnerParams:
 
 #: Fields added after v0.1: at their defaults a task reads as v0.1 wrote it.
 _AFTER_V01 = ("exploration", "tolerance", "ilc_gain", "ilc_prior", "pibb_covariance_rate", "pibb_min_std",
-              "ilc_speed_scales", "ilc_steps_per_scale", "bayes_target")
+              "ilc_speed_scales", "ilc_steps_per_scale", "bayes_target", "ilc_passage")
 
 
 def _is_real(value: object) -> bool:

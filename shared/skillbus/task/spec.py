@@ -490,6 +490,7 @@ def _build(data: dict, text: str, profile_override: str | None = None) -> Task:
         "ilc_speed_scales": _scales,
         "ilc_steps_per_scale": _integer,
         "bayes_target": _text,
+        "ilc_passage": _text,
     }
     learner = _typed_section(data, "learner", LearnerParams, learner_conv)
 
