@@ -7,6 +7,8 @@ For each task and profile it learns, with `skillbus learn` in this process's mac
 * ``ilc``: nominal ILC, learned on the profile's one arm;
 * ``ilc+ensemble``: ILC over an ensemble of the uncertainty below (``--arms`` drawn and the
   corners, objective worst, passage speeds 1, 0.7, 0.5, 0.35, 0.25);
+* ``ilc+per-joint``: the same ensemble, with ILC's per-joint passage (each joint slowed
+  until its error's spread over the arms is within 0.95 x the tolerance);
 * ``bayes-pi2``: the paper's learner on the nominal arm, the best of the rest on 5.1;
 
 then rolls each run's final skill out on ``--held-out`` arms drawn with another seed plus
@@ -17,7 +19,7 @@ minimum unless given: servo lag +-3 ms, payload 0-2 kg, friction x0.5-2, compens
 
 Reports, per run: the worst and p90 via-point error on the held-out arms, misses of the
 tolerance, protective stops, smoothness relative to the imitation (median over the arms),
-roll-outs (candidates x arms) and wall time. Writes benchmarks/results/transfer.json and .md.
+roll-outs (candidates x arms) and wall time. Writes benchmarks/results/<--out>.json and .md (default transfer).
 """
 
 from __future__ import annotations
@@ -41,6 +43,7 @@ SKILLBUS = [sys.executable, "-m", "skillbus.cli"]
 UNCERTAINTY = ("servo_lag = [-3.0, 3.0]\npayload_mass = [0.0, 2.0]\nfriction_scale = [0.5, 2.0]\n"
                "friction_compensation = [0.8, 1.0]\n")
 SCALES = "ilc_speed_scales = [1.0, 0.7, 0.5, 0.35, 0.25]\nilc_steps_per_scale = 3\n"
+PER_JOINT = 'ilc_passage = "per-joint"\n'
 
 
 def with_uncertainty(text: str, profile: str, arms: int, ranges: str, learner_extra: str = "") -> str:
@@ -82,11 +85,12 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[1])
     parser.add_argument("--tasks", nargs="+", default=["paper_5_1", "paper_5_2_corrected"])
     parser.add_argument("--profiles", nargs="+", default=["ur5-cb3"])
-    parser.add_argument("--learners", nargs="+", default=["ilc", "ilc+ensemble", "bayes-pi2"])
+    parser.add_argument("--learners", nargs="+", default=["ilc", "ilc+ensemble", "ilc+per-joint", "bayes-pi2"])
     parser.add_argument("--held-out", type=int, default=50)
     parser.add_argument("--arms", type=int, default=4, help="drawn arms of the training ensemble (plus its corners)")
     parser.add_argument("--uncertainty", default=UNCERTAINTY, help="the [uncertainty] ranges, TOML lines")
     parser.add_argument("--updates", type=int, default=30)
+    parser.add_argument("--out", default="transfer", help="results file name in benchmarks/results (.json, .md)")
     args = parser.parse_args()
     rows = []
     with tempfile.TemporaryDirectory() as tmp_name:
@@ -102,10 +106,12 @@ def main() -> int:
                                                  + f"command_delay_cycles = [{delay + 1}, {delay + 1}]\n"))
                 robust = tmp / f"{name}_{profile}_robust.toml"
                 robust.write_text(with_uncertainty(text, profile, args.arms, args.uncertainty, SCALES))
+                per_joint = tmp / f"{name}_{profile}_per_joint.toml"
+                per_joint.write_text(with_uncertainty(text, profile, args.arms, args.uncertainty, PER_JOINT))
                 for learner in args.learners:
                     out = tmp / f"{name}_{profile}_{learner}"
-                    task, algorithm = (robust, "ilc") if learner == "ilc+ensemble" else (ROOT / "tasks" / f"{name}.toml",
-                                                                                       learner)
+                    task, algorithm = {"ilc+ensemble": (robust, "ilc"), "ilc+per-joint": (per_joint, "ilc")}.get(
+                        learner, (ROOT / "tasks" / f"{name}.toml", learner))
                     wall = learn(task, algorithm, out, profile, args.updates)
                     meta = json.loads((out / "run.json").read_text())
                     size = meta.get("ensemble", {}).get("size", 1)
@@ -123,14 +129,14 @@ def main() -> int:
     load = os.getloadavg()
     result = {"date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()), "load": load, "uncertainty": args.uncertainty,
               "arms": args.arms, "held_out": args.held_out, "rows": rows}
-    (RESULTS / "transfer.json").write_text(json.dumps(result, indent=2))
+    (RESULTS / f"{args.out}.json").write_text(json.dumps(result, indent=2))
     md = ["| task | profile | learner | held-out arms | worst (mrad) | p90 (mrad) | misses | stops | smoothness | "
           "roll-outs (candidates) | wall (s) |", "|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for r in rows:
         md.append(f"| {r['task']} | {r['profile']} | {r['learner']} | {r['held_out']} | {1e3 * r['worst']:.2f} | "
                   f"{1e3 * r['p90']:.2f} | {r['misses']} | {r['stops']} | {r['smoothness']:.2f}x | "
                   f"{r['rollouts']} ({r['candidates']}) | {r['wall_s']:.0f} |")
-    (RESULTS / "transfer.md").write_text("\n".join(md) + "\n")
+    (RESULTS / f"{args.out}.md").write_text("\n".join(md) + "\n")
     print("\n".join(md))
     return 0
 
