@@ -95,9 +95,12 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
     import json
     from pathlib import Path
 
-    from skillbus.calib import CalibrationError, calibrate, read_recording
+    from skillbus.calib import DEFAULT_FIT, CalibrationError, calibrate, read_recording
 
-    fit = [] if args.fit.strip().lower() == "none" else [n.strip() for n in args.fit.split(",") if n.strip()]
+    if args.fit is None:
+        fit: list[str] = list(DEFAULT_FIT)
+    else:
+        fit = [] if args.fit.strip().lower() == "none" else [n.strip() for n in args.fit.split(",") if n.strip()]
     if args.delay_cycles is not None and args.delay_cycles < 0:
         raise CalibrationError(f"--delay-cycles {args.delay_cycles}, expected an integer >= 0")
     recordings = [read_recording(r, args.format, joint_topic=args.joint_topic, command_topic=args.command_topic,
@@ -131,9 +134,11 @@ def _calibrate_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--gain", type=float, default=None, help="servoj gain it was streamed with (default: the profile's)")
     p.add_argument("--delay-cycles", type=int, default=None,
                    help="control cycles from sending a command to the controller using it (default: the profile's)")
-    p.add_argument("--fit", default="payload_mass,friction_compensation",
+    p.add_argument("--fit", default=None,
                    help="the arm's parameters fitted to the tracking, comma-separated among payload_mass, "
-                        "friction_scale, friction_compensation; none: the servo lag only")
+                        "friction_scale, friction_compensation, tracking_lag (default: payload_mass,"
+                        "friction_compensation,tracking_lag; tracking_lag only from recordings with target_q); "
+                        "none: the servo lag only")
     p.add_argument("--joint-topic", default="/joint_states", help="ros2: the sensor_msgs/JointState topic")
     p.add_argument("--command-topic", default=None,
                    help="ros2: the JointTrajectory or Float64MultiArray command topic (default: the bag's only one)")
@@ -233,8 +238,8 @@ _TOOLS: dict[str, Command] = {
     "export": Command("write a finished run's learned skill for a real UR (URScript, ur_rtde, CSV, ROS 2), checked "
                       "against the joint limits", _export_args, _cmd_export, order=100),
     "status": Command("print the live runs and workers on the bus", _status_args, _cmd_status, order=110),
-    "calibrate": Command("estimate a UR profile's servo lag, payload and friction, with their uncertainty, from "
-                         "recordings of the real arm", _calibrate_args, _cmd_calibrate, order=105),
+    "calibrate": Command("estimate a UR profile's servo lag, payload, friction and tracking lag, with their "
+                         "uncertainty, from recordings of the real arm", _calibrate_args, _cmd_calibrate, order=105),
 }
 
 

@@ -4,7 +4,8 @@ recordings in each input format, and recordings it cannot use refused with the r
 The recordings come from the simulator itself (skillbus.calib.synthetic): 10 s of every
 joint moving on ur5-cb3 with a servo lag 1.2 ms longer than the profile's and a 1.6 kg
 payload, actual_q with 0.1 mrad of encoder noise (seeded). The tolerances are the issue's:
-the lag within 0.5 ms, the payload within 0.3 kg.
+the lag within 0.5 ms, the payload within 0.3 kg. One more recording has the arm follow its
+target 1.5 ms late (the profile: 0.4 ms), to be found within 0.3 ms.
 """
 
 from __future__ import annotations
@@ -29,6 +30,8 @@ HIDDEN = dataclasses.replace(
     servo_lag_per_lookahead=PROFILE.servo_lag_per_lookahead + HIDDEN_LAG_SHIFT / PROFILE.servo_lookahead_time)
 LAG_TOL = 0.5e-3
 PAYLOAD_TOL = 0.3
+HIDDEN_TRACKING_LAG = 1.5e-3  # s the joint loop follows the target late (the profile's: 0.4 ms)
+TRACKING_LAG_TOL = 0.3e-3
 
 pytestmark = pytest.mark.slow
 
@@ -50,6 +53,11 @@ def files(recording, tmp_path_factory):
     return paths
 
 
+@pytest.fixture(scope="module")
+def lagged_recording() -> Recording:
+    return simulate_recording(dataclasses.replace(HIDDEN, tracking_lag=HIDDEN_TRACKING_LAG), duration=10.0, seed=0)
+
+
 def lag_of(config: SimConfig) -> float:
     return config.servo_lag
 
@@ -57,6 +65,7 @@ def lag_of(config: SimConfig) -> float:
 def test_the_hidden_arm_differs_from_the_profile_by_more_than_the_tolerances():
     assert abs(HIDDEN.servo_lag - PROFILE.servo_lag) - HIDDEN_LAG_SHIFT == pytest.approx(0, abs=1e-12)
     assert HIDDEN_LAG_SHIFT > LAG_TOL and abs(HIDDEN_PAYLOAD - PROFILE.payload_mass) > PAYLOAD_TOL
+    assert abs(HIDDEN_TRACKING_LAG - PROFILE.tracking_lag) > TRACKING_LAG_TOL
 
 
 def test_track_target_replays_what_execute_did_and_adjust_equals_a_new_simulator(recording):
@@ -70,11 +79,26 @@ def test_track_target_replays_what_execute_did_and_adjust_equals_a_new_simulator
         np.testing.assert_array_equal(sim.track_target(servo_target(q_cmd, q_cmd[0], PROFILE)).q, ex.q)
         sim.adjust(payload_mass=HIDDEN_PAYLOAD, friction_compensation=0.8)
         adjusted = sim.track_target(ex.q_target).q
+        sim.adjust(tracking_lag=HIDDEN_TRACKING_LAG)
+        lagged = sim.track_target(ex.q_target).q
+        lagged_execute = sim.execute(q_cmd, np.zeros_like(q_cmd), q_cmd[0]).q
         with pytest.raises(ValueError, match="cannot adjust servo_gain"):
             sim.adjust(servo_gain=300.0)
+        with pytest.raises(ValueError, match=r"sim.tracking_lag is -0.001 s, expected a lag in \[0, 0.1\] s"):
+            sim.adjust(tracking_lag=-1e-3)
+        # Back to the profile's arm: the first run's motion again, bit for bit.
+        sim.adjust(payload_mass=PROFILE.payload_mass, friction_compensation=PROFILE.friction_compensation,
+                   tracking_lag=PROFILE.tracking_lag)
+        np.testing.assert_array_equal(sim.track_target(ex.q_target).q, ex.q)
+        np.testing.assert_array_equal(sim.execute(q_cmd, np.zeros_like(q_cmd), q_cmd[0]).q, ex.q)
     with UR5Sim(dataclasses.replace(PROFILE, payload_mass=HIDDEN_PAYLOAD, friction_compensation=0.8)) as fresh:
         np.testing.assert_array_equal(fresh.track_target(ex.q_target).q, adjusted)
+    with UR5Sim(dataclasses.replace(PROFILE, payload_mass=HIDDEN_PAYLOAD, friction_compensation=0.8,
+                                    tracking_lag=HIDDEN_TRACKING_LAG)) as fresh:
+        np.testing.assert_array_equal(fresh.track_target(ex.q_target).q, lagged)
+        np.testing.assert_array_equal(fresh.execute(q_cmd, np.zeros_like(q_cmd), q_cmd[0]).q, lagged_execute)
     assert np.abs(adjusted - ex.q).max() > 1e-5  # the change shows
+    assert np.abs(lagged - adjusted).max() > 1e-4  # the lag's too: 1.1 ms more at up to ~0.9 rad/s
 
 
 def test_ur_rtde_csv_through_the_command_line(files, tmp_path, capsys):
@@ -85,17 +109,19 @@ def test_ur_rtde_csv_through_the_command_line(files, tmp_path, capsys):
     snippet = tomllib.loads(out.read_text())
     sim, unc = snippet["sim"], snippet["uncertainty"]
     assert sim["profile"] == "ur5-cb3"
-    assert set(sim) == {"profile", "servo_lag_per_lookahead", "payload_mass", "friction_compensation"}
+    assert set(sim) == {"profile", "servo_lag_per_lookahead", "payload_mass", "friction_compensation", "tracking_lag"}
     found = dataclasses.replace(PROFILE, servo_lag_per_lookahead=sim["servo_lag_per_lookahead"])
     assert abs(lag_of(found) - HIDDEN.servo_lag) < LAG_TOL
     assert abs(sim["payload_mass"] - HIDDEN_PAYLOAD) < PAYLOAD_TOL
     assert abs(sim["friction_compensation"] - HIDDEN.friction_compensation) < 0.05
+    assert abs(sim["tracking_lag"] - HIDDEN.tracking_lag) < TRACKING_LAG_TOL  # the profile's 0.4 ms
     assert {"arms": 8, "seed": 0, "objective": "cvar", "alpha": 0.25}.items() <= unc.items()
-    for key in ("servo_lag", "payload_mass", "friction_compensation"):
+    for key in ("servo_lag", "payload_mass", "friction_compensation", "tracking_lag"):
         lo, hi = unc[key]
         assert lo < hi, key
-    lo, hi = unc["servo_lag"]
-    assert lo < 0 < hi  # ms around the [sim] lag
+    for key in ("servo_lag", "tracking_lag"):
+        lo, hi = unc[key]
+        assert lo < 0 < hi, key  # ms around the [sim] lag
     assert 0 <= unc["payload_mass"][0] < sim["payload_mass"] < unc["payload_mass"][1]
     assert unc["friction_compensation"][0] >= 0 and unc["friction_compensation"][1] <= 1
     data = json.loads(report.read_text())
@@ -115,6 +141,7 @@ def test_rtde_log_without_commands_gives_the_tracking_but_not_the_servo_lag(file
     result = calibrate([rec], "ur5-cb3")
     assert "servo_lag_per_lookahead" not in result.estimates
     assert abs(result.estimates["payload_mass"].value - HIDDEN_PAYLOAD) < PAYLOAD_TOL
+    assert abs(result.estimates["tracking_lag"].value - HIDDEN.tracking_lag) < TRACKING_LAG_TOL  # target_q has it
     snippet = tomllib.loads(result.toml())
     assert "servo_lag_per_lookahead" not in snippet["sim"] and "servo_lag" not in snippet["uncertainty"]
     assert any("cannot be estimated" in n for n in result.notes)
@@ -128,6 +155,41 @@ def test_ros2_bag_with_joint_trajectory_commands(files):
     assert abs(result.estimates["payload_mass"].value - HIDDEN_PAYLOAD) < PAYLOAD_TOL
     payload = result.estimates["payload_mass"]
     assert payload.uncertainty[0] < payload.value < payload.uncertainty[1]
+    # Without target_q the arm's lag behind the target shows only in the servo lag's sum: not fitted.
+    assert "tracking_lag" not in result.estimates and result.tracking["fitted"] == ["payload_mass",
+                                                                                    "friction_compensation"]
+    assert any(n.startswith("no recording holds target_q") and "profile's 0.40 ms stands" in n for n in result.notes)
+    assert result.config.tracking_lag == PROFILE.tracking_lag
+
+
+def test_a_hidden_tracking_lag_is_recovered_with_its_uncertainty(lagged_recording, tmp_path):
+    """The arm 1.5 ms behind its target instead of the profile's 0.4 ms: the default fit finds it
+    within 0.3 ms, and the servo lag, payload and compensation within their tolerances (without
+    the lag in the fit, the compensation would drop to ~0.7 to make one). The [uncertainty]
+    range is in ms around the [sim] value, as the task file takes it."""
+    from skillbus.task.uncertainty import parse_uncertainty
+
+    path = tmp_path / "lagged.csv"
+    write_csv(lagged_recording, path, command_prefix="servoj_q_")
+    result = calibrate([read_recording(path)], "ur5-cb3")
+    lag = result.estimates["tracking_lag"]
+    assert abs(lag.value - HIDDEN_TRACKING_LAG) < TRACKING_LAG_TOL
+    assert 0 < lag.se < 0.05e-3 and abs(lag.value - HIDDEN_TRACKING_LAG) < 4 * lag.se
+    assert abs(result.config.servo_lag - HIDDEN.servo_lag) < LAG_TOL
+    assert abs(result.estimates["payload_mass"].value - HIDDEN_PAYLOAD) < PAYLOAD_TOL
+    assert abs(result.estimates["friction_compensation"].value - HIDDEN.friction_compensation) < 0.05
+    assert result.tracking["after"]["rms_mrad"] == pytest.approx(0.1, rel=0.15)  # the encoder's noise left
+    assert not result.notes
+    snippet = tomllib.loads(result.toml())
+    sim, unc = snippet["sim"], snippet["uncertainty"]
+    assert abs(sim["tracking_lag"] - HIDDEN_TRACKING_LAG) < TRACKING_LAG_TOL
+    lo, hi = unc["tracking_lag"]
+    assert lo == pytest.approx(-2e3 * lag.se, rel=0.01) and hi == pytest.approx(2e3 * lag.se, rel=0.01)
+    # The snippet as a task takes it: every arm's lag within the [sim] value + the range.
+    nominal = SimConfig(**{**profile_defaults("ur5-cb3"), **sim})
+    arms = parse_uncertainty(unc, nominal).ensemble(nominal)
+    offsets = [1e3 * (a.tracking_lag - nominal.tracking_lag) for a in arms]
+    assert lo - 1e-9 <= min(offsets) < 0 < max(offsets) <= hi + 1e-9
 
 
 def test_ros2_bag_with_float64_array_commands_servo_lag_only(files):
@@ -223,6 +285,9 @@ def test_a_parameter_at_its_bound_leaves_the_others_their_standard_errors(tmp_pa
     assert payload.value == pytest.approx(1e-3, abs=1e-6) and np.isnan(payload.se)
     assert payload.uncertainty == (0.0, 10.0)
     assert any(n.startswith("payload_mass ended at its bound 0.001") for n in result.notes)
+    # One joint tells the compensation and the lag apart poorly (both lag it by ~its speed): noted.
+    assert abs(result.estimates["tracking_lag"].value - PROFILE.tracking_lag) < TRACKING_LAG_TOL
+    assert any(n.startswith("friction_compensation and tracking_lag are correlated +0.9") for n in result.notes)
     text = result.toml()
     assert "payload_mass = 0.001  # kg (no standard error: see the notes)" in text
     assert "inf" not in text and "nan" not in text

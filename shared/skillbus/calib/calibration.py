@@ -8,9 +8,10 @@
   the controller's target (ur-rtde CSV) or of the arm (ros2 bag, less the joint loop's
   own lag) behind the command (skillbus.calib.lag), turned into the profile's ratio
   (skillbus.calib.fit.servo_ratio) at the recording's look-ahead, gain and delay;
-* the arm behind the joint loop, by default ``payload_mass`` and
-  ``friction_compensation`` (or ``friction_scale``), fitted to the recorded motion
-  (skillbus.calib.fit.fit_tracking);
+* the arm behind the joint loop, by default ``payload_mass``, ``friction_compensation``
+  (or ``friction_scale``) and ``tracking_lag``, fitted to the recorded motion
+  (skillbus.calib.fit.fit_tracking); ``tracking_lag`` only from recordings with target_q
+  (in a bag it cannot be told from the servo lag, and the profile's stands);
 * the target -> actual lag of every recording that has target_q, and of the fitted model.
 
 :meth:`Calibration.toml` writes a ``[sim]`` table and an ``[uncertainty]`` table for a
@@ -31,6 +32,7 @@ from skillbus.calib.fit import (
     DEFAULT_FIT,
     MIN_PAYLOAD,
     PARAMETERS,
+    SEARCH_UNIT,
     SERVO_SEARCH,
     TRACK_SEARCH,
     fit_tracking,
@@ -59,13 +61,15 @@ class Estimate:
     Attributes
     ----------
     name : str
-        servo_lag_per_lookahead, payload_mass, friction_scale or friction_compensation.
+        servo_lag_per_lookahead, payload_mass, friction_scale, friction_compensation or
+        tracking_lag.
     value, se : float
-        The estimate and its standard error, in the parameter's unit.
+        The estimate and its standard error, in the parameter's unit (tracking_lag in s).
     uncertainty : (float, float)
         The ``[uncertainty]`` range as the task file takes it: servo_lag in ms added to
         the [sim] lag, payload_mass in kg, friction_scale as a factor on the [sim]
-        friction, friction_compensation as a fraction.
+        friction, friction_compensation as a fraction, tracking_lag in ms added to the
+        [sim] tracking_lag (the estimate, which [sim] holds).
     unit : str
     """
 
@@ -133,16 +137,23 @@ class Calibration:
         if "friction_compensation" in est:
             e = est["friction_compensation"]
             lines.append(f"friction_compensation = {_num(e.value, e.se)}  # {_pm(e.se)}")
+        if "tracking_lag" in est:
+            e = est["tracking_lag"]
+            lines.append(f"tracking_lag = {_num(e.value, e.se)}  # s: {1e3 * e.value:.3f} "
+                         + (f"+- {_num(1e3 * e.se, 1e3 * e.se)} ms" if math.isfinite(e.se) else f"ms {_pm(e.se)}"))
         lines += ["", "[uncertainty]"]
         u = self.uncertainty
         lines += [f"arms = {u['arms']}", f"seed = {u['seed']}", f'objective = "{u["objective"]}"',
                   f"alpha = {u['alpha']!r}"]
         comments = {"servo_lag": "ms, added to the [sim] lag (through the look-ahead filter)",
                     "payload_mass": "kg, absolute", "friction_scale": "x the [sim] viscous and Coulomb friction",
-                    "friction_compensation": "fraction of the friction compensated"}
+                    "friction_compensation": "fraction of the friction compensated",
+                    "tracking_lag": "ms, added to the [sim] tracking_lag (the arm's lag behind the target)"}
         for name, e in est.items():
             key = "servo_lag" if name == "servo_lag_per_lookahead" else name
             se = e.se * self.config.servo_lookahead_time * 1e3 if key == "servo_lag" else e.se
+            if key == "tracking_lag":
+                se = 1e3 * e.se
             if key == "friction_scale":
                 se = e.se / e.value if e.value > 0 else math.inf
             lo, hi = (_num(v, se) for v in e.uncertainty)
@@ -230,7 +241,8 @@ def calibrate(recordings: Sequence[Recording], profile: str = "ur5-cb3", lookahe
         were made with (default: the profile's).
     fit : sequence of str, or None
         The arm's parameters to fit to the tracking (keys of skillbus.calib.fit.PARAMETERS);
-        None or empty: the servo lag only.
+        None or empty: the servo lag only. ``tracking_lag`` is left out, with a note, when
+        no recording holds target_q.
 
     Returns
     -------
@@ -291,6 +303,14 @@ def calibrate(recordings: Sequence[Recording], profile: str = "ur5-cb3", lookahe
         actuals.append(actual)
         reports.append(info)
 
+    fit = tuple(fit or ())
+    if "tracking_lag" in fit and all(rec.target is None for rec in recordings):
+        # The target of a bag is servoj's model: the arm's lag behind it and servoj's own lag
+        # show only as their sum (command -> actual), which the servo lag takes.
+        fit = tuple(n for n in fit if n != "tracking_lag")
+        notes.append("no recording holds target_q: the arm's lag behind the controller's target (tracking_lag) and "
+                     "servoj's lag show only as their sum, command -> actual; tracking_lag is not fitted and the "
+                     f"profile's {1e3 * config.tracking_lag:.2f} ms stands (the servo lag takes the rest)")
     estimates: dict[str, Estimate] = {}
     if not ratios:
         notes.append("no recording holds the streamed command: servoj's lag (command -> target) cannot be estimated "
@@ -343,13 +363,18 @@ def calibrate(recordings: Sequence[Recording], profile: str = "ur5-cb3", lookahe
                 rel = se / value if value > 0 and math.isfinite(se) else math.inf
                 rng = (max(0.0, 1.0 - RANGE_SE * rel), 1.0 + RANGE_SE * rel) if math.isfinite(rel) else (
                     lo_b / value if value > 0 else 0.0, hi_b / value if value > 0 else math.inf)
+            elif name == "tracking_lag":  # ms added to the [sim] value, as the task file takes it
+                changes[name] = value
+                rng = ((RANGE_SE * -1e3 * se, RANGE_SE * 1e3 * se) if math.isfinite(se)
+                       else (1e3 * (lo_b - value), 1e3 * (hi_b - value)))  # not identified: the fit's range
+                rng = (max(rng[0], -1e3 * value), rng[1])  # the arm's lag stays >= 0
             elif not math.isfinite(se):  # not identified by the recordings: the whole valid range
                 changes[name] = value
                 rng = (lo_b, hi_b)
             else:
                 changes[name] = value
                 rng = (max(lo_b, value - RANGE_SE * se), min(hi_b, value + RANGE_SE * se))
-            estimates[name] = Estimate(name, value, se, rng, {"payload_mass": "kg"}.get(name, ""))
+            estimates[name] = Estimate(name, value, se, rng, {"payload_mass": "kg", "tracking_lag": "s"}.get(name, ""))
         config = replace(config, **changes)
         loop_lags = [signal_lag(np.arange(len(q)) * dt, tgt, np.arange(len(q)) * dt, q, TRACK_SEARCH,
                                 "model's target -> actual") for tgt, q in zip(targets, result.executed, strict=True)]
@@ -366,7 +391,9 @@ def calibrate(recordings: Sequence[Recording], profile: str = "ur5-cb3", lookahe
             if name == "payload_mass":
                 lo_b = max(lo_b, MIN_PAYLOAD)
             value = estimates[name].value
-            if math.isclose(value, lo_b, abs_tol=1e-6) or math.isclose(value, hi_b, abs_tol=1e-6):
+            unit = SEARCH_UNIT.get(name, 1.0)  # where the fit's own bound test looks (the tracking lag in ms)
+            if math.isclose(value / unit, lo_b / unit, abs_tol=1e-6) or math.isclose(value / unit, hi_b / unit,
+                                                                                     abs_tol=1e-6):
                 notes.append(f"{name} ended at its bound {value:g}: it has no standard error there, and its "
                              "[uncertainty] range is the whole valid range")
             elif not math.isfinite(estimates[name].se):

@@ -11,7 +11,8 @@ Two fits (docs/calibration.md, "skillbus calibrate"):
    shows, by the same method on the same command, the lag measured on the arm; the
    recording's look-ahead, gain and delay are given (the profile's by default).
 2. :func:`fit_tracking`: the arm behind the joint loop (payload mass, a scale on the
-   profile's viscous and Coulomb friction, the friction compensation), by bounded least
+   profile's viscous and Coulomb friction, the friction compensation, the tracking lag:
+   how late the loop follows the controller's target), by bounded least
    squares (scipy.optimize.least_squares) of the profile's joint loop, fed with the
    recorded controller target (UR5Sim.track_target), against the recorded actual
    positions. Each evaluation is one PyBullet run per recording; the standard errors
@@ -33,6 +34,7 @@ from skillbus.robot.profiles import SimConfig
 
 __all__ = [
     "SERVO_SEARCH",
+    "SEARCH_UNIT",
     "TRACK_SEARCH",
     "PARAMETERS",
     "DEFAULT_FIT",
@@ -55,10 +57,18 @@ PARAMETERS: dict[str, tuple[float, float]] = {
     "payload_mass": (0.0, 10.0),  # kg, SimConfig's range
     "friction_scale": (0.05, 10.0),  # x the profile's viscous and Coulomb friction
     "friction_compensation": (0.0, 1.0),
+    "tracking_lag": (0.0, 5e-3),  # s the joint loop follows the target late (the profiles': 0.4 ms)
 }
+#: The unit the search sees each parameter in, in the parameter's own (SI) units: the
+#: tracking lag in ms, so that its finite-difference step and scale are those of the others.
+SEARCH_UNIT: dict[str, float] = {"tracking_lag": 1e-3}
 #: What ``skillbus calibrate`` fits by default: the friction's scale and its compensation
 #: move the tracking the same way (only scale * (1 - compensation) shows), so one of them.
-DEFAULT_FIT = ("payload_mass", "friction_compensation")
+#: The tracking lag is told apart from the compensation by a motion of several joints
+#: (correlated about +0.7 on the generated recording, whose six joints move: each joint's
+#: friction lags it by its own friction over its own stiffness, the lag every joint alike),
+#: less so by one joint alone (+0.98 on the base alone: the note says so).
+DEFAULT_FIT = ("payload_mass", "friction_compensation", "tracking_lag")
 #: s: the start of each recording left out of the residuals (the replay starts at rest).
 WARMUP = 0.25
 #: kg: the least payload the simulator takes (PyBullet takes a link of mass 0 for a fixed one).
@@ -133,7 +143,7 @@ class TrackingFit:
     names : tuple of str
         The parameters fitted (keys of PARAMETERS).
     values, se : tuple of float
-        Their estimates and standard errors.
+        Their estimates and standard errors, in the parameters' own units (tracking_lag in s).
     correlation : array, shape (p, p)
     before, after : dict
         :func:`residual_stats` of the profile as given and as fitted.
@@ -197,7 +207,8 @@ def fit_tracking(targets: Sequence[np.ndarray], actuals: Sequence[np.ndarray], c
     names : sequence of str
         Keys of PARAMETERS.
     initial : sequence of float, optional
-        Where the search starts (default: the profile's values, :func:`start_value`).
+        Where the search starts, in the parameters' own units (default: the profile's
+        values, :func:`start_value`). The search itself sees each in SEARCH_UNIT.
 
     Raises
     ------
@@ -218,23 +229,25 @@ def fit_tracking(targets: Sequence[np.ndarray], actuals: Sequence[np.ndarray], c
     if base.payload_mass <= 0:  # adjust() changes the mass of a loaded payload link
         base = replace(base, payload_mass=1.0)
     counter = [0]
+    # The search runs on x / unit (SEARCH_UNIT: the tracking lag in ms); values and errors are in SI.
+    unit = np.array([SEARCH_UNIT.get(n, 1.0) for n in names])
     with UR5Sim(base) as sim:
         def run(x: np.ndarray) -> list[np.ndarray]:
-            sim.adjust(**_changes(config, names, x))
+            sim.adjust(**_changes(config, names, x * unit))
             counter[0] += 1
             return [sim.track_target(tgt).q for tgt in targets]
 
         def residual(x: np.ndarray) -> np.ndarray:
             return np.concatenate([(q - a)[skip:].ravel() for q, a in zip(run(x), actuals, strict=True)]) * 1e3  # mrad
 
-        x0 = np.array([start_value(config, n) for n in names])
+        x0 = np.array([start_value(config, n) for n in names]) / unit
         before = residual_stats([(q - a)[skip:] for q, a in zip(run(x0), actuals, strict=True)])
         # The payload's floor is the simulator's least mass: below it the fit would see a flat cost.
         lower = np.array([max(PARAMETERS[n][0], MIN_PAYLOAD) if n == "payload_mass" else PARAMETERS[n][0]
-                          for n in names])
-        upper = np.array([PARAMETERS[n][1] for n in names])
+                          for n in names]) / unit
+        upper = np.array([PARAMETERS[n][1] for n in names]) / unit
         try:
-            first = x0 if initial is None else np.asarray(initial, dtype=float)
+            first = x0 if initial is None else np.asarray(initial, dtype=float) / unit
             result = least_squares(residual, np.clip(first, lower, upper), bounds=(lower, upper), method="trf",
                                    diff_step=1e-3, x_scale=np.maximum(np.abs(x0), 0.1), xtol=1e-6, ftol=1e-8,
                                    max_nfev=60)
@@ -244,7 +257,7 @@ def fit_tracking(targets: Sequence[np.ndarray], actuals: Sequence[np.ndarray], c
     after = residual_stats([(q - a)[skip:] for q, a in zip(executed, actuals, strict=True)])
     jac = np.asarray(result.jac)
     m, p = jac.shape
-    s2 = 2.0 * float(result.cost) / max(1, m - p) * 1e-6  # the residuals were in mrad, the values in SI
+    s2 = 2.0 * float(result.cost) / max(1, m - p) * 1e-6  # the residuals were in mrad, the values in search units
     jac = jac * 1e-3
     # A parameter at a bound, or one the recording does not move (a zero column: the payload
     # on a motion of the base alone), has no standard error (NaN); the others get theirs from
@@ -267,7 +280,8 @@ def fit_tracking(targets: Sequence[np.ndarray], actuals: Sequence[np.ndarray], c
     with np.errstate(invalid="ignore", divide="ignore"):
         corr = cov / np.outer(se, se)
     after["lag1_autocorrelation"] = rho
-    return TrackingFit(names=names, values=tuple(float(v) for v in result.x), se=tuple(float(v) for v in se),
+    return TrackingFit(names=names, values=tuple(float(v) for v in result.x * unit),
+                       se=tuple(float(v) for v in se * unit),
                        correlation=corr, before=before, after=after, evaluations=counter[0], executed=executed)
 
 

@@ -335,13 +335,16 @@ class UR5Sim:
         return Execution(t=t, q=ex_q, qd=ex_qd, qdd=qdd, torque=torque, q_target=q_t, stop=None)
 
     #: The fields of the config :meth:`adjust` changes in place.
-    ADJUSTABLE = ("payload_mass", "viscous_friction", "coulomb_friction", "friction_compensation")
+    ADJUSTABLE = ("payload_mass", "viscous_friction", "coulomb_friction", "friction_compensation", "tracking_lag")
 
     def adjust(self, **changes) -> None:
-        """Change the arm's payload mass, joint friction or friction compensation in place.
+        """Change the arm's payload mass, joint friction, friction compensation or tracking lag in place.
 
         For fits that execute many variants of one arm (skillbus.calib): cheaper than
-        loading a new simulator, with the same results bit for bit. The payload's mass
+        loading a new simulator, with the same results bit for bit. The friction, its
+        compensation and the tracking lag are read from the config on every run (the
+        joint loop's reference, :func:`tracking_reference`, is made from
+        ``tracking_lag`` each time), so changing the config is enough. The payload's mass
         (and the inertia of its 5 cm sphere) is changed on the loaded link, so the
         simulator must have been created with a payload (``payload_mass > 0``), and the
         mass stays > 0 (PyBullet takes a link of mass 0 for a fixed one).
