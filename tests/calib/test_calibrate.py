@@ -180,6 +180,11 @@ def test_a_hidden_tracking_lag_is_recovered_with_its_uncertainty(lagged_recordin
     assert abs(result.estimates["friction_compensation"].value - HIDDEN.friction_compensation) < 0.05
     assert result.tracking["after"]["rms_mrad"] == pytest.approx(0.1, rel=0.15)  # the encoder's noise left
     assert not result.notes
+    # Six joints tell the lag from the compensation: each joint's friction lags it by its own amount.
+    corr = np.array(result.tracking["correlation"])
+    assert result.tracking["fitted"] == ["payload_mass", "friction_compensation", "tracking_lag"]
+    np.testing.assert_allclose(np.diag(corr), 1.0)
+    assert 0.5 < corr[1, 2] < 0.8 and abs(corr[0, 2]) < 0.1
     snippet = tomllib.loads(result.toml())
     sim, unc = snippet["sim"], snippet["uncertainty"]
     assert abs(sim["tracking_lag"] - HIDDEN_TRACKING_LAG) < TRACKING_LAG_TOL

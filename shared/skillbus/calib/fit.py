@@ -278,7 +278,7 @@ def fit_tracking(targets: Sequence[np.ndarray], actuals: Sequence[np.ndarray], c
     diagonal = np.diag(cov)
     se = np.where(np.isnan(diagonal), np.nan, np.sqrt(np.clip(np.nan_to_num(diagonal, nan=0.0), 0.0, None))) * inflation
     with np.errstate(invalid="ignore", divide="ignore"):
-        corr = cov / np.outer(se, se)
+        corr = cov / np.outer(se, se) * inflation**2  # the covariance's own: the widening is in se alone
     after["lag1_autocorrelation"] = rho
     return TrackingFit(names=names, values=tuple(float(v) for v in result.x * unit),
                        se=tuple(float(v) for v in se * unit),
