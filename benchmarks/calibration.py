@@ -7,7 +7,8 @@ profile), skillbus.calib.synthetic generates a 10 s recording of the simulated a
 real encoder's noise (0.1 mrad on actual_q, seeded), writes it in each input format
 (ur-rtde CSV with the command, RTDE CSV without it, ROS 2 bag with JointTrajectory
 commands and joint states), reads it back and calibrates it with the defaults of
-`skillbus calibrate` (payload_mass and friction_compensation fitted). The table gives
+`skillbus calibrate` (payload_mass, friction_compensation and, but for the bag, tracking_lag
+fitted; the hidden arms keep the profile's tracking_lag). The table gives
 each estimate's error and standard error; the issue's targets are the lag within
 +-0.5 ms and the payload within +-0.3 kg (issue 22, "Calibration").
 
