@@ -131,7 +131,8 @@ class UR5Sim:
         self.robot = pybullet.loadURDF(
             payload_urdf(self.config.payload_mass, self.config.payload_com) if self.config.is_ur else _resolved_urdf(),
             useFixedBase=True,
-            flags=pybullet.URDF_USE_INERTIA_FROM_FILE,
+            # No visual shapes: nothing here renders, and they are half of a loaded arm's memory.
+            flags=pybullet.URDF_USE_INERTIA_FROM_FILE | pybullet.URDF_IGNORE_VISUAL_SHAPES,
             physicsClientId=c,
         )
         names = {}
@@ -789,7 +790,7 @@ class _ControllerModel:
         self._client = c = pybullet.connect(pybullet.DIRECT)
         self.robot = pybullet.loadURDF(
             payload_urdf(config.payload_declared_mass, config.payload_com), useFixedBase=True,
-            flags=pybullet.URDF_USE_INERTIA_FROM_FILE, physicsClientId=c)
+            flags=pybullet.URDF_USE_INERTIA_FROM_FILE | pybullet.URDF_IGNORE_VISUAL_SHAPES, physicsClientId=c)
         pybullet.setGravity(0.0, 0.0, -config.gravity, physicsClientId=c)
         names, links = {}, {}
         for j in range(pybullet.getNumJoints(self.robot, physicsClientId=c)):
