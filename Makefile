@@ -29,8 +29,8 @@ install: $(STAMP)
 # On the realistic UR5 CB3 profile (servoj lag, payload, friction, protective stops): the
 # one-shot conditioning misses the via-point; ILC, learning from what the arm executed,
 # closes the gap in a few roll-outs. Then ILC over an ensemble of arms (servo lag +-3 ms,
-# payload 0.5-1.5 kg), and every skill on held-out arms: the nominal skill misses the
-# tolerance there, the ensemble's holds. The summary at the end shows them all.
+# a payload of 0-2 kg set to within 0.2 kg), and every skill on held-out arms: the nominal
+# skill misses the tolerance there, the ensemble's holds. The summary at the end shows them all.
 demo: $(STAMP)
 	$(BIN)/skillbus check tasks/paper_5_1.toml --profile ur5-cb3
 	SKILLBUS_SIMULATE_DEMOS=1 SKILLBUS_ALGORITHMS="conditioning ilc bayes-pi2" \
