@@ -39,8 +39,7 @@ import numpy as np
 from skillbus.errors import UsageError
 from skillbus.learn.ilc import ILC
 from skillbus.learn.loop import InProcessEvaluator, LearnResult, imitate
-from skillbus.runs.execution import ExecutionError, executed_rollout, execution_problems, read_execution
-from skillbus.runs.export.text import safe
+from skillbus.runs.execution import ExecutionError, executed_rollout, execution_problems, read_execution, run_name
 from skillbus.runs.folder import RunFolder, RunFolderError
 from skillbus.task.costs import PART_NAMES
 from skillbus.task.spec import load_task
@@ -87,7 +86,7 @@ def step_from_execution(recording: str | Path, out: str | Path | None = None, ru
     if task.digest() != meta.get("task_digest"):
         raise ExecutionError(f"{parent.path}/task.toml does not match the run's task digest: it was edited after the run")
     update = int(meta["updates"])
-    problems = execution_problems(rec, task.digest(), " ".join(safe(parent.path.name).split()),
+    problems = execution_problems(rec, task.digest(), run_name(parent.path),
                                   task.skill.duration, task.sim.control_rate, update)
     if problems:
         raise ExecutionError("refused: " + "; ".join(problems))

@@ -38,7 +38,7 @@ from pathlib import Path
 
 import numpy as np
 
-from skillbus.bus.rollout_messages import Job, Result, Status, TaskBlob
+from skillbus.bus.rollout_messages import INCOMPLETE_RECORDING, Job, Result, Status, TaskBlob
 from skillbus.bus.rollout_wire import from_message
 from skillbus.bus.schema import MessageError
 from skillbus.bus.transport import keys, put, serve_queries, subscribe_liveliness_to_queue, subscribe_to_queue
@@ -46,8 +46,7 @@ from skillbus.bus.wire import decode, encode
 from skillbus.errors import SkillbusError, UsageError
 from skillbus.learn.loop import keep_flags
 from skillbus.learn.rollout import RolloutResult
-from skillbus.runs.execution import with_header
-from skillbus.runs.export.text import safe
+from skillbus.runs.execution import run_name, with_header
 from skillbus.runs.folder import RunFolder
 from skillbus.task.spec import Task
 
@@ -72,8 +71,6 @@ class _Incomplete(Exception):
     """An execution that completed, whose recording lost samples: it may be made again."""
 
 
-#: The start of a robot's error result for an incomplete recording (skillbus_worker.robot.INCOMPLETE).
-INCOMPLETE = "incomplete recording"
 
 
 @dataclass(frozen=True)
@@ -316,7 +313,7 @@ class RobotEvaluator:
         recording = b"" if result is None else result.recording
         if recording:
             names = self.policies.get(np.ascontiguousarray(weights).tobytes(),
-                                      {"run": " ".join(safe(self.folder.path.name).split()),
+                                      {"run": run_name(self.folder.path),
                                        "run_path": str(self.folder.path)})
             recording = with_header(recording, names)
         kept = self.folder.add_execution(entry, recording, payload)
@@ -324,7 +321,7 @@ class RobotEvaluator:
             log.info("execution %d on %s: via-point error %.3g rad (kept as %s)", kept["number"], robot,
                      rolled.cost.max_via_point_error, kept["recording"])
             return rolled
-        if result is not None and result.error.startswith(INCOMPLETE):
+        if result is not None and result.error.startswith(INCOMPLETE_RECORDING):
             raise _Incomplete(f"execution {kept['number']} on robot {robot}: {result.error}")
         if result is not None:
             raise RobotStoppedError(f"execution {kept['number']} on robot {robot} ended: {result.error}. "
@@ -345,7 +342,7 @@ def init_policy(folder: RunFolder, meta: dict) -> dict[bytes, dict]:
     """RobotEvaluator's ``policies`` for a run started from ``folder`` (``--init``): its final
     weights name it, as the exported script of that run would (skillbus.runs.export)."""
     weights = np.ascontiguousarray(folder.read_result()["weights"], dtype=float)
-    return {weights.tobytes(): {"run": " ".join(safe(folder.path.name).split()), "run_path": str(folder.path),
+    return {weights.tobytes(): {"run": run_name(folder.path), "run_path": str(folder.path),
                                 "policy": "final", "update": int(meta["updates"])}}
 
 

@@ -48,7 +48,7 @@ from pathlib import Path
 from typing import TextIO
 
 from skillbus.bus.ready import ReadyFile, add_ready_file_arg
-from skillbus.bus.rollout_messages import Job, Result
+from skillbus.bus.rollout_messages import INCOMPLETE_RECORDING, Job, Result
 from skillbus.bus.rollout_wire import to_message
 from skillbus.bus.schema import LIMITS, MessageError
 from skillbus.bus.transport import add_transport_args, keys, put, transport_from_args
@@ -68,7 +68,6 @@ log = logging.getLogger("skillbus.robot")
 ROBOT = Role("robot", keys.robot, keys.robot_job, keys.robot_result, keys.robot_credit)
 #: How an error result starts when the arm executed the skill but its recording lost RTDE
 #: samples (a starved robot PC): the one error a learner may answer by sending the job again.
-INCOMPLETE = "incomplete recording"
 
 
 @dataclass(frozen=True)
@@ -192,7 +191,7 @@ class _Robot(_Worker):
         assert done.recording is not None
         problems = recording_problems(done.recording, task.skill.duration, sim.control_rate)
         if problems:  # e.g. RTDE packages lost on a starved robot PC: not learned from
-            return self._error(job, f"{INCOMPLETE}: the execution completed, but its recording cannot be learned "
+            return self._error(job, f"{INCOMPLETE_RECORDING}: the execution completed, but its recording cannot be learned "
                                     "from: " + "; ".join(problems), recording)
         try:
             rolled, offset = executed_rollout(task, job.weights, done.recording)

@@ -32,7 +32,11 @@ from skillbus.bus.schema import (
 from skillbus.robot.model import N_JOINTS
 from skillbus.robot.profiles import PROFILES, STOP_REASONS, ProtectiveStop
 
-__all__ = ["ArmResult", "Credit", "Job", "Result", "Status", "TaskBlob"]
+__all__ = ["INCOMPLETE_RECORDING", "ArmResult", "Credit", "Job", "Result", "Status", "TaskBlob"]
+
+#: How a robot worker's error result for an execution whose recording lost RTDE samples
+#: begins: the one error a learner makes again by itself (``learn --robot-recording-retries``).
+INCOMPLETE_RECORDING = "incomplete recording"
 
 
 @dataclass(frozen=True)

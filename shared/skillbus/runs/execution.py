@@ -41,13 +41,14 @@ from skillbus.errors import SkillbusError
 from skillbus.learn.rollout import RolloutResult, commanded_trajectory
 from skillbus.robot.model import N_JOINTS
 from skillbus.robot.sim import Execution, servo_target
+from skillbus.runs.export.text import safe
 from skillbus.task.costs import CostResult, via_point_cost
 from skillbus.task.spec import Task
 
 __all__ = [
     "FORMAT", "VERSION", "COLUMNS", "HEADER_KEYS", "ExecutionError", "ExecutionRecording",
     "read_execution", "write_execution", "execution_problems", "executed_on_grid", "start_offset",
-    "executed_cost", "executed_rollout", "recording_problems", "with_header",
+    "executed_cost", "executed_rollout", "recording_problems", "with_header", "run_name",
 ]
 
 FORMAT = "skillbus-execution"
@@ -478,3 +479,9 @@ def executed_rollout(task: Task, weights: np.ndarray, rec: ExecutionRecording) -
                           torque=np.zeros_like(q), q_target=target)
     tracking = float(np.abs(q[1:] - q_cmd[1:]).max())
     return RolloutResult(cost, tracking, execution, q_cmd), offset
+
+
+def run_name(path: str | Path) -> str:
+    """The name of the run folder ``path`` as an execution recording's header holds it:
+    printable, on one line (``# run:`` of HEADER_KEYS)."""
+    return " ".join(safe(Path(path).name).split())
