@@ -46,7 +46,7 @@ from skillbus.bus.rollout_wire import arms_from_message, from_message
 from skillbus.bus.schema import MessageError
 from skillbus.bus.transport import keys, put, subscribe_liveliness_to_queue, subscribe_to_queue
 from skillbus.bus.wire import decode, encode
-from skillbus.learn.rollout import check_finite, rollout, simulator
+from skillbus.learn.rollout import MAX_SIMULATORS, check_finite, rollout, simulator
 from skillbus.robot.model import N_JOINTS
 from skillbus.task.spec import Task, TaskError, parse_served_task
 
@@ -105,8 +105,8 @@ def _child_main(argv: list[str] | None = None) -> int:
 
     In: ``(source, profile, digest, warm)`` once, then ``(batch, index, weights, keep,
     arms)`` per check (None: stop). Out: ``("hello", None, describe())`` once the task is
-    parsed, ``("ready", None, None)`` once the simulator is built (at once unless
-    ``warm``), then one ``("reference", (batch, index), result)`` or ``("check_failed",
+    parsed, ``("ready", None, None)`` once the simulators are built (the task's arm, or
+    its ensemble's arms up to the simulator cache; at once unless ``warm``), then one ``("reference", (batch, index), result)`` or ``("check_failed",
     (batch, index), message)`` per check. With ``arms`` (a job with arms), the result is
     the tuple of the roll-outs on those arms of the task's ensemble, in their order.
     """
@@ -130,8 +130,9 @@ def _child_main(argv: list[str] | None = None) -> int:
         conn.send(("check_failed", None, f"the learner's checker: {exc}"))
         return 1
     conn.send(("hello", None, describe()))
-    if warm:
-        simulator(task.sim)  # built now (about 0.6 s), not when the first check is waited for
+    if warm:  # built now (about 0.3-0.6 s each), not when the first check is waited for
+        for sim in (task.arms or (task.sim,))[:MAX_SIMULATORS]:  # an ensemble's jobs carry its arms
+            simulator(sim)
     conn.send(("ready", None, None))
     while True:
         try:
