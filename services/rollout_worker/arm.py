@@ -235,6 +235,11 @@ class URArm:
                     error = (f"speed scaling: the arm was slowed to {scaling:.3g} of the skill's speed at t = "
                              f"{k * dt:.3f} s (the pendant's speed slider, or reduced mode); the execution was "
                              "stopped, since it no longer follows the skill's timing")
+                    # A stop reports a speed scaling of 0 too, often a cycle before the next servoJ
+                    # is refused: then the stop is the cause, not the slider.
+                    problem = self._state_problem(receive)
+                    if problem and not problem.startswith("speed scaling"):
+                        error = f"{problem} (speed scaling {scaling:.3g} at t = {k * dt:.3f} s of the skill)"
                     break
                 control.waitPeriod(t0)
             seconds["stream"] = time.perf_counter() - clock
