@@ -378,10 +378,15 @@ class BusEvaluator:
         self._last_status = time.monotonic()
 
     def wait_ready(self, timeout: float = 30.0) -> bool:
-        """Wait until the learner can check results (its checker process has its simulator
-        built): True at once when trust checks are off. A run never needs this (its first
-        checks wait for the checker); a benchmark calls it, as it warms its pools."""
-        return not self.config.checks or self._checker.wait_ready(timeout)
+        """Wait until the learner's checker has started and, with trust checks on, can check
+        results (its simulators built); with them off, until it has announced the run's
+        numeric class, which the first batch waits for (rule 10). A run never needs this (its
+        first batch waits for what it needs); a benchmark calls it, as it warms its pools, so
+        that the checker's start (0.2-0.3 s of a core, on the cores the workers use) is not
+        in the time of a run without checks either."""
+        if self.config.checks:
+            return self._checker.wait_ready(timeout)
+        return self._checker.wait_class(timeout) is not None
 
     def _set_run_class(self) -> None:
         """Wait for the checker's numeric class and make it the run's (rule 10)."""

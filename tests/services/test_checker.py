@@ -109,7 +109,7 @@ def test_each_evaluator_keys_its_spot_checks_with_a_secret_and_stops_its_checker
         unchecked = BusEvaluator(session, "same-run", task, BusConfig(verify_first=0, verify_rate=0.0), status)
         try:
             assert first.dispatcher.config.seed != second.dispatcher.config.seed
-            assert first.wait_ready(60.0) and second.wait_ready(60.0) and unchecked.wait_ready(0.0)
+            assert first.wait_ready(60.0) and second.wait_ready(60.0) and unchecked.wait_ready(60.0)
             assert first._checker.warm and not unchecked._checker.warm
             checkers = [first._checker, second._checker, unchecked._checker]
             assert all(c.alive for c in checkers)
