@@ -24,6 +24,13 @@ runs and its start is not timed. Every evaluator starts warm: the pools' process
 the bus's workers have built their simulators (a first evaluation before any timing), and
 the bus's checker process (skillbus_learner.checker) has started (``wait_ready``). What
 that start takes is reported apart (it is paid once per run, while the first batch runs).
+
+Beside the wall times, the CPU seconds each evaluator's processes used during its runs
+(medians; read from /proc, Linux only): this process (the learner, or the pool's parent),
+the worker processes (the bus's, or the pool's), the router and the learner's checker.
+On two cores that are both busy, every CPU second the learner, router and checker take is
+half a second the workers do not have; what is left of the wall time is idle cores.
+Ray's processes are not counted (its raylet and GCS run beside the actors).
 """
 
 from __future__ import annotations
@@ -135,6 +142,37 @@ class RayEvaluator:
         self.ray.shutdown()
 
 
+def _cpu(pid: int | None, with_children: bool = False) -> float:
+    """CPU seconds (user + system) process ``pid`` has used, and with ``with_children`` its
+    live child processes too (a `worker -n 2`'s workers); 0 where /proc cannot tell."""
+    if pid is None:
+        return 0.0
+    total = 0.0
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            fields = f.read().rsplit(")", 1)[1].split()
+        total = (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+        if with_children:
+            with open(f"/proc/{pid}/task/{pid}/children") as f:
+                total += sum(_cpu(int(c)) for c in f.read().split())
+    except (OSError, ValueError, IndexError):
+        pass
+    return total
+
+
+def _own_cpu() -> float:
+    t = os.times()
+    return t.user + t.system
+
+
+def _usage(evaluator, pool: PoolEvaluator, worker_pid: int, router_pid: int) -> dict[str, float]:
+    """CPU seconds so far of each group of processes a run may use (:func:`_cpu`)."""
+    checker = getattr(getattr(evaluator, "_checker", None), "pid", None)
+    return {"learner": _own_cpu(), "bus workers": _cpu(worker_pid, with_children=True),
+            "pool workers": sum(_cpu(p.pid) for p in pool.pool._pool),  # type: ignore[attr-defined]
+            "router": _cpu(router_pid), "checker": _cpu(checker)}
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[2])
     parser.add_argument("--task", type=Path, default=TASK,
@@ -173,6 +211,8 @@ def main(argv: list[str] | None = None) -> int:
         times: dict[str, list[float]] = {"in-process": [], "Pool(2)": [], "Ray ActorPool(2)": [], "bus, 2 workers": [],
                                          "bus, 2 workers, no checks": []}
         weights: dict[str, np.ndarray] = {}
+        cpu: dict[str, list[dict[str, float]]] = {name: [] for name in times}
+        worker_pid, router_pid = services.pid("workers"), services.pid("router")
         counts: dict[str, dict] = {}
         checker_start: list[float] = []
         try:
@@ -210,9 +250,12 @@ def main(argv: list[str] | None = None) -> int:
                         evaluator = ray_pool
                     else:
                         evaluator = InProcessEvaluator()
+                    before = _usage(evaluator, pool, worker_pid, router_pid)
                     started = time.perf_counter()
                     result = learn(task, "bayes-pi2", 0, evaluator=evaluator, demos=demos, max_updates=args.updates)
                     times[name].append(time.perf_counter() - started)
+                    after = _usage(evaluator, pool, worker_pid, router_pid)
+                    cpu[name].append({k: after[k] - before[k] for k in after})
                     weights[name] = result.weights
                     if isinstance(evaluator, BusEvaluator):
                         counts[name] = evaluator.counts
@@ -237,6 +280,15 @@ def main(argv: list[str] | None = None) -> int:
         t = statistics.median(ts)
         print(f"| {name} | {t:.2f} | {base / t:.2f}x |")
     print(f"weights bit-identical across all: {same}")
+    print("\nCPU seconds used during a run (median), by process; idle = 2 cores x wall - the sum")
+    print("| evaluator | learner | workers | router | checker | sum | idle of 2 cores |\n|---|---:|---:|---:|---:|---:|---:|")
+    for name, runs in cpu.items():
+        med = {k: statistics.median(r[k] for r in runs) for k in runs[0]}
+        workers = med["bus workers"] if name.startswith("bus") else med["pool workers"] if name == "Pool(2)" else 0.0
+        total = med["learner"] + workers + med["router"] + med["checker"]
+        note = " (actors not counted)" if name.startswith("Ray") else ""
+        print(f"| {name}{note} | {med['learner']:.2f} | {workers:.2f} | {med['router']:.2f} | {med['checker']:.2f} "
+              f"| {total:.2f} | {2 * statistics.median(times[name]) - total:.2f} |")
     if checker_start:
         print(f"the bus's checker process: started and ready in {statistics.median(checker_start):.2f} s (median)")
     for name, c in counts.items():
