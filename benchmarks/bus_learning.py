@@ -51,7 +51,7 @@ from pathlib import Path
 
 import numpy as np
 
-from skillbus.testing.harness import Services
+from skillbus.testing.harness import Services, end_on_signals
 
 ROOT = Path(__file__).resolve().parents[1]
 TASK = ROOT / "tasks" / "paper_5_1.toml"
@@ -186,6 +186,7 @@ def main(argv: list[str] | None = None) -> int:
                         help="results of each worker checked before any is used (default BusConfig's 1)")
     parser.add_argument("--no-backups", action="store_true", help="the bus without backup tasks")
     args = parser.parse_args(argv)
+    end_on_signals()  # killed, it still stops every service it started (its finally clauses run)
 
     from skillbus.bus.rollout_messages import Status
     from skillbus.bus.transport import TransportConfig, open_session

@@ -101,7 +101,6 @@ import json
 import multiprocessing as mp
 import platform
 import re
-import signal
 import subprocess
 import sys
 import threading
@@ -117,7 +116,7 @@ from skillbus.bus.transport import TransportConfig, keys, open_session
 from skillbus.learn.loop import InProcessEvaluator, imitate, task_demos
 from skillbus.learn.rollout import rollout
 from skillbus.task.spec import Task, load_task, parse_task
-from skillbus.testing.harness import Services
+from skillbus.testing.harness import Services, end_on_signals
 from skillbus_learner.bus import BusConfig, BusEvaluator
 from skillbus_worker.worker import WorkerConfig
 
@@ -735,15 +734,9 @@ def write_results(bench: Bench, numbers: dict, identical: dict[str, bool]) -> No
     print(f"\nwrote {args.out.relative_to(ROOT) if args.out.is_relative_to(ROOT) else args.out}")
 
 
-def _terminate(signum, _frame):
-    raise SystemExit(128 + signum)
-
-
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
-    # A SIGTERM (or SIGHUP) ends the run through the finally clauses: no service left behind.
-    signal.signal(signal.SIGTERM, _terminate)
-    signal.signal(signal.SIGHUP, _terminate)
+    end_on_signals()  # a SIGTERM (or SIGHUP) ends the run through the finally clauses: no service left behind
 
     bench = Bench(args)
     try:

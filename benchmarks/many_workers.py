@@ -45,7 +45,7 @@ from pathlib import Path
 
 import numpy as np
 
-from skillbus.testing.harness import Services
+from skillbus.testing.harness import Services, end_on_signals
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -68,6 +68,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--arms", type=int, default=1,
                         help="arms of the light task's ensemble, each candidate one multi-arm job (default 1: none)")
     args = parser.parse_args(argv)
+    end_on_signals()  # killed, it still stops every service it started (its finally clauses run)
     if not 1 <= args.arms <= 64:
         parser.error(f"--arms is {args.arms}, expected 1 to 64 (an [uncertainty]'s arms)")
 

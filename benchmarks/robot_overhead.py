@@ -33,7 +33,7 @@ import time
 from pathlib import Path
 
 from skillbus.runs.folder import RunFolder
-from skillbus.testing.harness import Services
+from skillbus.testing.harness import Services, end_on_signals
 from skillbus.testing.ur_emulator import start_ur_emulator
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -47,6 +47,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--profile", default="ur5-cb3", choices=("ur5-cb3", "ur5e"))
     parser.add_argument("--speed-fraction", type=float, default=0.1, help="the robot's moveJ speed (default 0.1)")
     args = parser.parse_args(argv)
+    end_on_signals()  # killed, it still stops every service it started (its finally clauses run)
     if args.executions < 2:
         parser.error("--executions is at least 2")
     with tempfile.TemporaryDirectory(prefix="skillbus-robot-bench-") as tmp:

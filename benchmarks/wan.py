@@ -42,7 +42,7 @@ from pathlib import Path
 
 import numpy as np
 
-from skillbus.testing.harness import Services
+from skillbus.testing.harness import Services, end_on_signals
 
 ROOT = Path(__file__).resolve().parents[1]
 TASK = ROOT / "tasks" / "paper_5_1.toml"
@@ -132,6 +132,7 @@ def main(argv: list[str] | None = None) -> int:
                         help="comma-separated workers: local, remote@RTT (s), remote@RTT/LOSS; e.g. local,remote@0.6")
     parser.add_argument("--verbose", action="store_true", help="per-worker round trip, roll-out time, results")
     args = parser.parse_args(argv)
+    end_on_signals()  # killed, it still stops every service it started (its finally clauses run)
 
     from skillbus.learn.loop import InProcessEvaluator, learn, task_demos
     from skillbus.task.spec import load_task

@@ -36,8 +36,8 @@ from typing import Any
 from skillbus.bus.ready import read_ready_file
 from skillbus.errors import SkillbusError
 
-__all__ = ["Services", "ServiceError", "OTHER_CLASS", "free_port", "stop_processes", "wait_ready_file",
-           "wait_for_subscriber", "wait_for_queryable"]
+__all__ = ["Services", "ServiceError", "OTHER_CLASS", "end_on_signals", "free_port", "stop_processes",
+           "wait_ready_file", "wait_for_subscriber", "wait_for_queryable"]
 
 
 class ServiceError(SkillbusError, RuntimeError):
@@ -48,6 +48,19 @@ class ServiceError(SkillbusError, RuntimeError):
 #: machine with AVX2 (skillbus.fpenv): its machine's own kernels, and OpenBLAS's AVX ones,
 #: which sum in another order than the pinned Haswell kernels.
 OTHER_CLASS = {"SKILLBUS_NATIVE_FLOAT": "1", "OPENBLAS_CORETYPE": "Sandybridge"}
+
+
+def _terminate(signum: int, _frame: Any) -> None:
+    raise SystemExit(128 + signum)
+
+
+def end_on_signals() -> None:
+    """Make SIGTERM and SIGHUP end this process through its ``finally`` clauses (SystemExit
+    128 + the signal), as Ctrl-C does, so that a script killed with ``kill`` still runs its
+    :meth:`Services.cleanup` and leaves no router or worker behind. Call it in the main
+    thread of a script that starts services."""
+    signal.signal(signal.SIGTERM, _terminate)
+    signal.signal(signal.SIGHUP, _terminate)
 
 
 def free_port() -> int:
