@@ -317,3 +317,41 @@ def test_rows_that_repeat_a_timestamp_count_once_the_first(files, tmp_path):
     np.testing.assert_array_equal(read.t, original.t)
     np.testing.assert_array_equal(read.actual, original.actual)
     np.testing.assert_array_equal(read.target, original.target)
+
+
+def test_a_value_the_search_left_next_to_its_bound_is_on_it():
+    """The bounded search stops near a bound, not on it: on a real UR5's base-only log the
+    tracking lag ended at 1.5e-8 s (1.5e-5 of its 5 ms range) and, not counted as on the bound,
+    got a standard error of 0.74 s and a range the task loader refused. Within 1e-4 of the
+    range it is on the bound; a value the recording does pin near it (1.35e-6 s +- 4e-6) is not."""
+    from skillbus.calib.fit import bound_reached
+
+    assert bound_reached("tracking_lag", 1.52e-8) == 0.0
+    assert bound_reached("tracking_lag", 1.35e-6) is None
+    assert bound_reached("tracking_lag", 5e-3 - 1e-9) == 5e-3
+    assert bound_reached("payload_mass", 1e-3 + 1e-7) == 1e-3  # the simulator's least mass
+    assert bound_reached("friction_compensation", 1.0 - 1e-5) == 1.0
+    assert bound_reached("friction_compensation", 0.62) is None
+
+
+def test_a_lag_that_ends_on_its_bound_gives_a_range_a_task_takes(tmp_path):
+    """An arm with no tracking lag (the profile's is 0.4 ms): the fit takes it to its bound 0,
+    says so naming the bound, and the [uncertainty] it writes stays within the fit's range
+    (the arm's lag 0-5 ms) and loads as a task's."""
+    from skillbus.task.uncertainty import parse_uncertainty
+
+    hidden = dataclasses.replace(PROFILE, tracking_lag=0.0)
+    path = tmp_path / "no_lag.csv"
+    write_csv(simulate_recording(hidden, duration=6.0, seed=2), path, command_prefix=None)
+    result = calibrate([read_recording(path)], "ur5-cb3")
+    lag = result.estimates["tracking_lag"]
+    assert lag.value < 1e-9 and np.isnan(lag.se)
+    assert any(n.startswith("tracking_lag ended at its bound 0 (estimate") for n in result.notes)
+    lo, hi = lag.uncertainty
+    assert lo == pytest.approx(-1e3 * lag.value) and hi == pytest.approx(5.0 - 1e3 * lag.value)
+    text = result.toml()
+    assert "-0.0," not in text and "inf" not in text and "nan" not in text
+    snippet = tomllib.loads(text)
+    nominal = SimConfig(**{**profile_defaults("ur5-cb3"), **snippet["sim"]})
+    arms = parse_uncertainty(snippet["uncertainty"], nominal).ensemble(nominal)
+    assert all(0.0 <= a.tracking_lag <= 5e-3 + 1e-12 for a in arms)

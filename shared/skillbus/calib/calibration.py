@@ -30,11 +30,10 @@ import numpy as np
 
 from skillbus.calib.fit import (
     DEFAULT_FIT,
-    MIN_PAYLOAD,
     PARAMETERS,
-    SEARCH_UNIT,
     SERVO_SEARCH,
     TRACK_SEARCH,
+    bound_reached,
     fit_tracking,
     model_target,
     on_grid,
@@ -43,6 +42,7 @@ from skillbus.calib.fit import (
 from skillbus.calib.lag import LagEstimate, estimate_lag, signal_lag
 from skillbus.calib.recording import CalibrationError, Recording
 from skillbus.robot.profiles import PROFILES, SimConfig, profile_defaults
+from skillbus.task.uncertainty import valid_range
 
 __all__ = ["Estimate", "Calibration", "calibrate", "UNCERTAINTY_DEFAULTS", "RANGE_SE"]
 
@@ -192,7 +192,7 @@ def _num(value: float, se: float) -> str:
     decimals = max(0, min(6, 1 - int(math.floor(math.log10(se))))) if se > 0 and math.isfinite(se) else 6
     if value != 0:
         decimals = max(decimals, min(6, 2 - int(math.floor(math.log10(abs(value))))))
-    return repr(round(value, decimals))
+    return repr(round(value, decimals) + 0.0)  # + 0.0: no "-0.0"
 
 
 def _pm(se: float) -> str:
@@ -348,9 +348,10 @@ def calibrate(recordings: Sequence[Recording], profile: str = "ur5-cb3", lookahe
         ratio, ratio_se = _combine(ratios)  # the last round's (within a tenth of an error of the fit's)
         config = replace(config, servo_lag_per_lookahead=ratio)
         lag_se_ms = 1e3 * ratio_se * config.servo_lookahead_time
-        lower = max(-RANGE_SE * lag_se_ms, -1e3 * ratio * config.servo_lookahead_time)
+        lo_t, hi_t = valid_range("servo_lag")
+        lower = max(-RANGE_SE * lag_se_ms, -1e3 * ratio * config.servo_lookahead_time, lo_t)
         estimates["servo_lag_per_lookahead"] = Estimate("servo_lag_per_lookahead", ratio, ratio_se,
-                                                        (lower, RANGE_SE * lag_se_ms), "s per s of look-ahead")
+                                                        (lower, min(RANGE_SE * lag_se_ms, hi_t)), "s per s of look-ahead")
 
     tracking: dict = {}
     if result is not None:
@@ -367,13 +368,15 @@ def calibrate(recordings: Sequence[Recording], profile: str = "ur5-cb3", lookahe
                 changes[name] = value
                 rng = ((RANGE_SE * -1e3 * se, RANGE_SE * 1e3 * se) if math.isfinite(se)
                        else (1e3 * (lo_b - value), 1e3 * (hi_b - value)))  # not identified: the fit's range
-                rng = (max(rng[0], -1e3 * value), rng[1])  # the arm's lag stays >= 0
+                rng = (max(rng[0], 1e3 * (lo_b - value)), min(rng[1], 1e3 * (hi_b - value)))  # within the fit's range
             elif not math.isfinite(se):  # not identified by the recordings: the whole valid range
                 changes[name] = value
                 rng = (lo_b, hi_b)
             else:
                 changes[name] = value
                 rng = (max(lo_b, value - RANGE_SE * se), min(hi_b, value + RANGE_SE * se))
+            lo_t, hi_t = valid_range(name)  # what a task file accepts (a range so wide it says little)
+            rng = (max(rng[0], lo_t), min(rng[1], hi_t))
             estimates[name] = Estimate(name, value, se, rng, {"payload_mass": "kg", "tracking_lag": "s"}.get(name, ""))
         config = replace(config, **changes)
         loop_lags = [signal_lag(np.arange(len(q)) * dt, tgt, np.arange(len(q)) * dt, q, TRACK_SEARCH,
@@ -387,15 +390,10 @@ def calibrate(recordings: Sequence[Recording], profile: str = "ur5-cb3", lookahe
             notes.append(f"{a} and {b} are correlated {c:+.3f} in the fit: the recording tells them apart "
                          "poorly (fit one of them)")
         for name in result.names:
-            lo_b, hi_b = PARAMETERS[name]
-            if name == "payload_mass":
-                lo_b = max(lo_b, MIN_PAYLOAD)
-            value = estimates[name].value
-            unit = SEARCH_UNIT.get(name, 1.0)  # where the fit's own bound test looks (the tracking lag in ms)
-            if math.isclose(value / unit, lo_b / unit, abs_tol=1e-6) or math.isclose(value / unit, hi_b / unit,
-                                                                                     abs_tol=1e-6):
-                notes.append(f"{name} ended at its bound {value:g}: it has no standard error there, and its "
-                             "[uncertainty] range is the whole valid range")
+            bound = bound_reached(name, estimates[name].value)  # the fit's own test
+            if bound is not None:
+                notes.append(f"{name} ended at its bound {bound:g} (estimate {estimates[name].value:.3g}): it has no "
+                             "standard error there, and its [uncertainty] range is the whole valid range")
             elif not math.isfinite(estimates[name].se):
                 notes.append(f"{name} is not identified by the recordings (they do not move it): it has no standard "
                              "error, and its [uncertainty] range is the whole valid range")

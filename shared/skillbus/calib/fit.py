@@ -243,9 +243,8 @@ def fit_tracking(targets: Sequence[np.ndarray], actuals: Sequence[np.ndarray], c
         x0 = np.array([start_value(config, n) for n in names]) / unit
         before = residual_stats([(q - a)[skip:] for q, a in zip(run(x0), actuals, strict=True)])
         # The payload's floor is the simulator's least mass: below it the fit would see a flat cost.
-        lower = np.array([max(PARAMETERS[n][0], MIN_PAYLOAD) if n == "payload_mass" else PARAMETERS[n][0]
-                          for n in names]) / unit
-        upper = np.array([PARAMETERS[n][1] for n in names]) / unit
+        lower = np.array([fit_bounds(n)[0] for n in names]) / unit
+        upper = np.array([fit_bounds(n)[1] for n in names]) / unit
         try:
             first = x0 if initial is None else np.asarray(initial, dtype=float) / unit
             result = least_squares(residual, np.clip(first, lower, upper), bounds=(lower, upper), method="trf",
@@ -285,9 +284,31 @@ def fit_tracking(targets: Sequence[np.ndarray], actuals: Sequence[np.ndarray], c
                        correlation=corr, before=before, after=after, evaluations=counter[0], executed=executed)
 
 
+#: A value within this share of its range from a bound of the fit is on the bound: the
+#: bounded search stops near a bound, not on it (the tracking lag ended at 1.5e-5 of its
+#: 5 ms range, with a standard error of 0.74 s, on a real UR5's base-only log).
+BOUND_TOLERANCE = 1e-4
+
+
 def _at_bound(value: float, lower: float, upper: float) -> bool:
-    """``value`` on (within 1e-6 of) a bound of the fit."""
-    return math.isclose(value, lower, abs_tol=1e-6) or math.isclose(value, upper, abs_tol=1e-6)
+    """``value`` on (within BOUND_TOLERANCE of the range from) a bound of the fit."""
+    tol = BOUND_TOLERANCE * (upper - lower)
+    return abs(value - lower) <= tol or abs(upper - value) <= tol
+
+
+def fit_bounds(name: str) -> tuple[float, float]:
+    """The bounds the joint-loop fit searches ``name`` in, in its own (SI) units."""
+    lower, upper = PARAMETERS[name]
+    return (max(lower, MIN_PAYLOAD) if name == "payload_mass" else lower), upper
+
+
+def bound_reached(name: str, value: float) -> float | None:
+    """The bound of the fit ``value`` of ``name`` ended on (as :func:`fit_tracking` tells
+    it: no standard error there), or None."""
+    lower, upper = fit_bounds(name)
+    if not _at_bound(value, lower, upper):
+        return None
+    return lower if abs(value - lower) <= abs(upper - value) else upper
 
 
 def _lag1_autocorrelation(residuals: Sequence[np.ndarray]) -> float:
