@@ -261,7 +261,11 @@ def main(argv: list[str] | None = None) -> int:
                     if isinstance(evaluator, BusEvaluator):
                         counts[name] = evaluator.counts
                         evaluator.close()
-                    print(f"repeat {rep} {name:15s} {times[name][-1]:6.2f} s", flush=True)
+                    used = cpu[name][-1]
+                    workers = used["bus workers"] if name.startswith("bus") else used["pool workers"]
+                    print(f"repeat {rep} {name:15s} {times[name][-1]:6.2f} s (CPU s: learner {used['learner']:.2f}, "
+                          f"workers {workers:.2f}, router {used['router']:.2f}, checker {used['checker']:.2f})",
+                          flush=True)
         finally:
             pool.close()
             ray_pool.close()
