@@ -322,14 +322,16 @@ def test_rows_that_repeat_a_timestamp_count_once_the_first(files, tmp_path):
 def test_a_value_the_search_left_next_to_its_bound_is_on_it():
     """The bounded search stops near a bound, not on it: on a real UR5's base-only log the
     tracking lag ended at 1.5e-8 s (1.5e-5 of its 5 ms range) and, not counted as on the bound,
-    got a standard error of 0.74 s and a range the task loader refused. Within 1e-4 of the
-    range it is on the bound; a value the recording does pin near it (1.35e-6 s +- 4e-6) is not."""
+    got a standard error of 0.74 s and a range the task loader refused. Within 0.1 us (0.1 g,
+    1e-4) it is on the bound; a value a recording pins near it is not (a lag of 1.35e-6 s +-
+    4e-6, a payload of 1.8 g +- 4.6 found on an arm that carries none)."""
     from skillbus.calib.fit import bound_reached
 
     assert bound_reached("tracking_lag", 1.52e-8) == 0.0
     assert bound_reached("tracking_lag", 1.35e-6) is None
     assert bound_reached("tracking_lag", 5e-3 - 1e-9) == 5e-3
     assert bound_reached("payload_mass", 1e-3 + 1e-7) == 1e-3  # the simulator's least mass
+    assert bound_reached("payload_mass", 1.8e-3) is None
     assert bound_reached("friction_compensation", 1.0 - 1e-5) == 1.0
     assert bound_reached("friction_compensation", 0.62) is None
 

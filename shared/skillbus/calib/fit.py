@@ -261,7 +261,8 @@ def fit_tracking(targets: Sequence[np.ndarray], actuals: Sequence[np.ndarray], c
     # A parameter at a bound, or one the recording does not move (a zero column: the payload
     # on a motion of the base alone), has no standard error (NaN); the others get theirs from
     # their own columns, so that one such parameter does not take the others' with it.
-    free = [i for i in range(p) if not _at_bound(result.x[i], lower[i], upper[i]) and np.any(jac[:, i] != 0)]
+    tol = np.array([BOUND_TOLERANCE[n] for n in names]) / unit
+    free = [i for i in range(p) if not _at_bound(result.x[i], lower[i], upper[i], tol[i]) and np.any(jac[:, i] != 0)]
     cov = np.full((p, p), np.nan)
     if free:
         sub = jac[:, free]
@@ -284,15 +285,16 @@ def fit_tracking(targets: Sequence[np.ndarray], actuals: Sequence[np.ndarray], c
                        correlation=corr, before=before, after=after, evaluations=counter[0], executed=executed)
 
 
-#: A value within this share of its range from a bound of the fit is on the bound: the
-#: bounded search stops near a bound, not on it (the tracking lag ended at 1.5e-5 of its
-#: 5 ms range, with a standard error of 0.74 s, on a real UR5's base-only log).
-BOUND_TOLERANCE = 1e-4
+#: How close to a bound of the fit a value is on it, in the parameter's own (SI) units: the
+#: bounded search stops near a bound, not on it (the tracking lag ended 1.5e-8 s above 0,
+#: with a standard error of 0.74 s, on a real UR5's base-only log), and far below anything
+#: a recording resolves (a payload of 0 kg is found to a few grams: 0.1 g is on the bound).
+BOUND_TOLERANCE: dict[str, float] = {"payload_mass": 1e-4, "friction_scale": 1e-4, "friction_compensation": 1e-4,
+                                     "tracking_lag": 1e-7}
 
 
-def _at_bound(value: float, lower: float, upper: float) -> bool:
-    """``value`` on (within BOUND_TOLERANCE of the range from) a bound of the fit."""
-    tol = BOUND_TOLERANCE * (upper - lower)
+def _at_bound(value: float, lower: float, upper: float, tol: float) -> bool:
+    """``value`` within ``tol`` of a bound of the fit."""
     return abs(value - lower) <= tol or abs(upper - value) <= tol
 
 
@@ -306,7 +308,7 @@ def bound_reached(name: str, value: float) -> float | None:
     """The bound of the fit ``value`` of ``name`` ended on (as :func:`fit_tracking` tells
     it: no standard error there), or None."""
     lower, upper = fit_bounds(name)
-    if not _at_bound(value, lower, upper):
+    if not _at_bound(value, lower, upper, BOUND_TOLERANCE[name]):
         return None
     return lower if abs(value - lower) <= abs(upper - value) else upper
 
