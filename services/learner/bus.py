@@ -43,6 +43,7 @@ from skillbus.bus.dispatch import (
     Fail,
     Garbage,
     Incompatible,
+    PartialReferenceIn,
     Quarantine,
     Redispatched,
     ReferenceFailed,
@@ -170,6 +171,9 @@ class BusConfig:
     verify_first, verify_rate : int, float
         Trust by determinism: each worker's first results checked, then this share
         (skillbus.bus.dispatch.DispatchConfig).
+    verify_arms : int
+        Arms of a job with arms that a spot check re-runs (0: every arm; the first checks
+        of a worker always re-run every arm).
     backup_tasks : bool
         Idle workers duplicate the slowest outstanding roll-outs of a batch.
     checker : str or None
@@ -189,6 +193,7 @@ class BusConfig:
     status_interval: float = 1.0
     verify_first: int = 1
     verify_rate: float = 0.05
+    verify_arms: int = 1
     backup_tasks: bool = True
     checker: str | None = None
     incompatible_timeout: float = 3.0
@@ -211,7 +216,8 @@ class BusConfig:
     def dispatch(self, seed: int = 0) -> DispatchConfig:
         return DispatchConfig(rollout_timeout=self.rollout_timeout, max_attempts=self.max_attempts,
                               verify_first=self.verify_first, verify_rate=self.verify_rate,
-                              backup_tasks=self.backup_tasks, corroborate_errors=True, seed=seed)
+                              verify_arms=self.verify_arms, backup_tasks=self.backup_tasks, corroborate_errors=True,
+                              seed=seed)
 
 
 class BusEvaluator:
@@ -529,7 +535,7 @@ class BusEvaluator:
             elif isinstance(action, Verify):
                 candidate, arms = self._jobs[action.index]
                 self._checker.check(self.batch, action.index, self._weights[candidate].copy(),
-                                    self._keep[action.index], arms)
+                                    self._keep[action.index], action.arms or arms)
             elif isinstance(action, Redispatched):
                 if action.reason == "deadline":
                     deadline.append(action.index)
@@ -594,7 +600,12 @@ class BusEvaluator:
         elif isinstance(item, CheckerHello):  # the class, set before the first batch (_set_run_class)
             return
         elif isinstance(item, CheckerAnswer):
-            event = ReferenceIn(item.batch, item.index, _fingerprint(item.result), item.result)
+            if item.batch == self.batch and item.arms and item.arms != self._jobs[item.index][1]:
+                # A spot check of some of the job's arms (rule 8 of skillbus.bus.dispatch).
+                event = PartialReferenceIn(item.batch, item.index,
+                                           {a: fingerprint(r) for a, r in zip(item.arms, item.result, strict=True)})
+            else:
+                event = ReferenceIn(item.batch, item.index, _fingerprint(item.result), item.result)
         elif isinstance(item, CheckerFailure):
             event = ReferenceFailed(item.batch, item.index, item.message)
         else:
@@ -629,7 +640,8 @@ class BusEvaluator:
         return ResultIn(result.run_id, result.worker_id, result.batch, result.index, result.attempt, result.ok,
                         result.error, tuple(result.per_step.shape), tuple(result.via_point_error.shape),
                         result.execution is not None, _fingerprint(rolled) if rolled is not None else "", rolled,
-                        result.rollout_seconds, result.held_seconds, arms)
+                        result.rollout_seconds, result.held_seconds, arms,
+                        tuple(fingerprint(r) for r in rolled) if isinstance(rolled, tuple) else ())
 
 
 def _fingerprint(outcome: RolloutResult | tuple[RolloutResult, ...]) -> str:

@@ -72,11 +72,13 @@ class CheckerHello:
 
 @dataclass(frozen=True)
 class CheckerAnswer:
-    """The reference roll-out of (batch, index)."""
+    """The reference roll-out of (batch, index): on ``arms`` of the task's ensemble (a
+    tuple of their roll-outs) when the check named arms."""
 
     batch: int
     index: int
     result: Any
+    arms: tuple[int, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -91,11 +93,12 @@ class CheckerFailure:
 CheckerEvent = CheckerHello | CheckerAnswer | CheckerFailure
 
 
-def _event(message: tuple) -> CheckerEvent:
-    """The child's ``(tag, key, payload)`` on the pipe as an inbox event."""
+def _event(message: tuple, arms: tuple[int, ...] = ()) -> CheckerEvent:
+    """The child's ``(tag, key, payload)`` on the pipe as an inbox event (``arms``: those of
+    the check it answers)."""
     tag, key, payload = message
     if tag == "reference":
-        return CheckerAnswer(key[0], key[1], payload)
+        return CheckerAnswer(key[0], key[1], payload, tuple(arms))
     return CheckerFailure(None if key is None else key[0], -1 if key is None else key[1], payload)
 
 
@@ -310,7 +313,7 @@ class ReferenceChecker(_Checker):
                     conn.send(None)
                     return
                 conn.send(item)
-                self.inbox.put(_event(conn.recv()))
+                self.inbox.put(_event(conn.recv(), item[4]))
         except (EOFError, OSError) as exc:
             if item is not None or not self._ready.is_set():
                 self._fail(item, f"the learner's checker process ended (exit code {self._exit_code()}): "
@@ -456,7 +459,7 @@ class RemoteChecker(_Checker):
                                                 f"result (arms {[a.arm for a in result.arms]}, expected "
                                                 f"{list(arms)}; per_step {[o.per_step.shape for o in outcomes]})"))
             return
-        self.inbox.put(CheckerAnswer(*key, arms_from_message(result) if arms else from_message(result)))
+        self.inbox.put(CheckerAnswer(*key, arms_from_message(result) if arms else from_message(result), arms))
 
     def close(self, timeout: float = 5.0) -> None:
         self._stop.set()

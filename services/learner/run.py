@@ -116,6 +116,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                    help="results of each worker checked in-process before any is used (0: trust all)")
     g.add_argument("--verify-rate", type=float, default=BusConfig.verify_rate,
                    help="share of a trusted worker's results checked afterwards")
+    g.add_argument("--verify-arms", type=int, default=BusConfig.verify_arms,
+                   help="arms of a job with arms that such a spot check rolls out again (0: every arm; a worker's "
+                        "first checks always take every arm)")
     g.add_argument("--no-backup-tasks", action="store_true",
                    help="no duplicates of the slowest roll-outs on idle workers at a batch's end")
     g.add_argument("--checker", metavar="ID", default=None,
@@ -172,7 +175,7 @@ def config_from_args(args: argparse.Namespace) -> LearnConfig:
         rerun_serve=args.rerun_serve,
         transport=transport_from_args(args),
         bus=BusConfig(rollout_timeout=args.rollout_timeout, no_worker_timeout=args.no_worker_timeout,
-                      verify_first=args.verify_first, verify_rate=args.verify_rate,
+                      verify_first=args.verify_first, verify_rate=args.verify_rate, verify_arms=args.verify_arms,
                       backup_tasks=not args.no_backup_tasks, checker=args.checker),
     )
 

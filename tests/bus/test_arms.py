@@ -354,10 +354,13 @@ class _Liar:
     """A worker session that rolls multi-arm jobs out honestly, here, and then lies on the
     last arm of each (its tracking error one ulp off): a worker wrong on one arm of many."""
 
-    def __init__(self, endpoint: str, task, worker_id: str = "liar-1-aaaaaa") -> None:
+    def __init__(self, endpoint: str, task, worker_id: str = "liar-1-aaaaaa", honest_first: int = 0,
+                 every_arm: bool = False) -> None:
         self.session = open_session(TransportConfig(connect=(endpoint,)))
         self.task = task
         self.worker_id = worker_id
+        self.honest_first = honest_first  # answers given right before the lies start
+        self.every_arm = every_arm  # lie on every arm, not only the last
         self.inbox: queue.Queue = queue.Queue()
         self.stop = threading.Event()
         self.answered = 0
@@ -384,7 +387,9 @@ class _Liar:
             arms = self.task.arms
             rolled = [rollout(self.task.on_arm(arms[i]), job.weights, keep_execution=job.keep_execution)
                       for i in job.arms]
-            rolled[-1] = dataclasses.replace(rolled[-1], tracking_error=np.nextafter(rolled[-1].tracking_error, 1.0))
+            if self.answered >= self.honest_first:
+                for k in range(len(rolled)) if self.every_arm else (-1,):
+                    rolled[k] = dataclasses.replace(rolled[k], tracking_error=np.nextafter(rolled[k].tracking_error, 1.0))
             answer = to_arms_message(job.arms, rolled, job.run_id, job.batch, job.index, job.attempt,
                                      self.worker_id, rollout_seconds=0.01)
             put(self.session, keys.result(job.run_id), encode(answer))
@@ -422,3 +427,53 @@ def test_a_worker_lying_on_one_arm_of_a_job_is_quarantined_and_changes_nothing(s
     q = meta["quarantined"][0]
     assert q["worker_fingerprint"] != q["reference_fingerprint"]
     assert "worker liar-1-aaaaaa quarantined" in log.read_text()
+
+
+@pytest.mark.processes
+def test_spot_checks_rerun_one_arm_of_a_job_and_catch_a_trusted_worker_that_turns_to_lying(services):
+    """Every result spot-checked (verify_rate 1) on jobs of 3 arms: an honest worker's are
+    checked on one arm each (the checker rolls out a third of what the workers do) and used;
+    a worker that answers its first (fully checked) job right and then lies on every arm is
+    caught by a one-arm check, which asks for the whole job's reference, and quarantined. The
+    batch is the in-process one, bit for bit."""
+    from skillbus.bus.rollout_messages import Status
+    from skillbus.learn.loop import InProcessEvaluator
+    from skillbus_learner.bus import BusConfig, BusEvaluator
+
+    task = parse_task(ensemble_source(6, n_rollouts=4))
+    endpoint = services.router()
+    services.worker("honest")
+    liar = _Liar(endpoint, task, honest_first=1, every_arm=True)
+    session = open_session(TransportConfig(connect=(endpoint,)))
+    try:
+        weights = imitate(task, task_demos(task)).mean + 1e-3 * np.random.default_rng(3).standard_normal((4, task.n_weights))
+        expected = InProcessEvaluator().evaluate(task, weights)
+        status = Status.initial("spot", task.name, "pi2", state="running")
+        evaluator = BusEvaluator(session, "spot", task, BusConfig(verify_rate=1.0), status)
+        asked: list[tuple[int, ...]] = []
+        check = evaluator._checker.check
+
+        def recording_check(batch, index, w, keep, arms=()):
+            asked.append(tuple(arms))
+            check(batch, index, w, keep, arms)
+
+        evaluator._checker.check = recording_check  # what the checker was asked to roll out
+        try:
+            assert evaluator.wait_ready(60.0)
+            got = [evaluator.evaluate(task, weights) for _ in range(2)]
+            d = evaluator.dispatcher
+        finally:
+            evaluator.close()
+    finally:
+        liar.close()
+        session.close()
+    for batch in got:
+        assert [fingerprint(r) for r in batch] == [fingerprint(r) for r in expected]
+    assert liar.answered >= 2, "the liar got no job after its first"
+    assert [q["worker"] for q in d.quarantined] == ["liar-1-aaaaaa"]
+    assert d.counts["verify_mismatches"] == 1
+    jobs = {arms for _, arms in evaluator._jobs}
+    assert all(len(arms) > 1 for arms in jobs)
+    one_arm = [a for a in asked if len(a) == 1]
+    assert len(one_arm) >= len(asked) // 2  # the spot checks: one arm each
+    assert any(a in jobs for a in asked)  # the first checks, and the liar's, of the whole job

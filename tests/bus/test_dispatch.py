@@ -626,3 +626,85 @@ def test_handle_reports_spoofed_answers_and_incompatible_workers_once():
     assert d.done and d.results() == [value(0)]
     assert d.handle(ReferenceFailed(None, -1, "the checker is gone"), 0.5) == [
         Fail("the learner's checker failed: the checker is gone")]
+
+
+# ---------------------------------------------------------------- rule 8: spot checks of some arms
+def _armed(verify_arms: int = 1) -> tuple[Dispatcher, Send, list]:
+    """A trusted worker, every result spot-checked, one job of 6 arms."""
+    d = Dispatcher(DispatchConfig(verify_first=0, verify_rate=1.0, verify_arms=verify_arms, seed=7))
+    join(d, "a", 1, 0, 0.0)
+    d.workers["a"].trusted = True
+    started = d.start_batch(1, 1, 0.0, arms=[(0, 1, 2, 3, 4, 5)])
+    return d, sends(started)[0], [a for a in started if isinstance(a, Verify)]
+
+
+def _arm_fps(lie_on: int | None = None) -> tuple[str, ...]:
+    return tuple(f"arm{j}" + ("-lie" if j == lie_on else "") for j in range(6))
+
+
+def _answer_arms(d: Dispatcher, s: Send, now: float, lie_on: int | None = None) -> list:
+    fps = _arm_fps(lie_on)
+    return d.on_result(s.worker, d.batch, s.index, s.attempt, True, "", "|".join(fps), fps, now, 0.03,
+                       arm_fingerprints=fps)
+
+
+def test_a_spot_check_of_a_trusted_workers_job_with_arms_reruns_one_arm_and_a_match_uses_the_result():
+    d, s, verifies = _armed()
+    assert len(verifies) == 1 and len(verifies[0].arms) == 1  # started with the job, one arm drawn
+    arm = verifies[0].arms[0]
+    assert _answer_arms(d, s, 0.05) == [] and not d.done  # held until the arm's reference comes
+    d.on_partial_reference(0, {arm: f"arm{arm}"}, 0.1)
+    assert d.done and d.results() == [_arm_fps()] and not d.quarantined
+    assert d.counts["verified"] == 1
+    # The draw is the seed's: another seed draws other arms for some jobs, the same seed the same.
+    again, _, same = _armed()
+    assert same == verifies
+    drawn = set()
+    for seed in range(20):
+        e = Dispatcher(DispatchConfig(verify_first=0, verify_rate=1.0, seed=seed))
+        join(e, "a", 1, 0, 0.0)
+        e.workers["a"].trusted = True
+        drawn |= {v.arms for v in e.start_batch(1, 1, 0.0, arms=[(0, 1, 2, 3, 4, 5)]) if isinstance(v, Verify)}
+    assert len(drawn) > 3
+
+
+def test_a_spot_checked_arm_that_differs_asks_for_the_whole_job_and_the_full_rules_decide():
+    d, s, verifies = _armed()
+    arm = verifies[0].arms[0]
+    _answer_arms(d, s, 0.05, lie_on=arm)
+    actions = d.on_partial_reference(0, {arm: f"arm{arm}"}, 0.1)
+    assert [a for a in actions if isinstance(a, Verify)] == [Verify(0)]  # every arm now
+    assert not d.done
+    truth = _arm_fps()
+    actions = d.on_reference(0, "|".join(truth), truth, 0.2)
+    assert any(isinstance(a, Quarantine) for a in actions)
+    assert d.done and d.results() == [truth]  # the reference stands; the lie never counts
+
+
+def test_a_lie_on_an_arm_the_spot_check_did_not_draw_passes_it_as_the_docs_say():
+    """The price of checking one arm of six: a lie on one other arm goes through that check
+    (with every arm checked, it would not)."""
+    d, s, verifies = _armed()
+    other = next(j for j in range(6) if j not in verifies[0].arms)
+    _answer_arms(d, s, 0.05, lie_on=other)
+    d.on_partial_reference(0, {a: f"arm{a}" for a in verifies[0].arms}, 0.1)
+    assert d.done and not d.quarantined
+    full, s, verifies = _armed(verify_arms=0)
+    assert verifies == [Verify(0)]  # verify_arms = 0: every arm
+
+
+def test_first_checks_and_checks_of_an_impersonated_id_rerun_every_arm():
+    first = Dispatcher(DispatchConfig(verify_first=1, verify_rate=1.0, seed=7))
+    join(first, "a", 1, 0, 0.0)
+    started = first.start_batch(1, 2, 0.0, arms=[(0, 1, 2), (3, 4, 5)])
+    assert [a for a in started if isinstance(a, Verify)] == [Verify(0)]  # untrusted: the whole first job
+    spoofed = Dispatcher(DispatchConfig(verify_first=0, verify_rate=1.0, seed=7))
+    join(spoofed, "a", 1, 0, 0.0)
+    spoofed.workers["a"].trusted = spoofed.workers["a"].spoofed = True
+    started = spoofed.start_batch(1, 1, 0.0, arms=[(0, 1, 2, 3, 4, 5)])
+    assert [a for a in started if isinstance(a, Verify)] == [Verify(0)]  # another session answers as it: all
+
+
+def test_verify_arms_is_validated():
+    with pytest.raises(Exception, match="verify_arms is -1"):
+        DispatchConfig(verify_arms=-1)

@@ -75,7 +75,13 @@ The rules, each tested in tests/bus/test_dispatch.py:
    result that failed one. A mismatch
    quarantines the worker for the run (with the evidence), discards every result of it
    not yet returned to the learner, and sends those roll-outs again; the checked
-   roll-out itself takes the reference's result.
+   roll-out itself takes the reference's result. A *spot* check of a trusted worker's
+   job with arms (more than ``verify_arms`` of them) re-runs only ``verify_arms`` of its
+   arms, drawn with ``seed`` (``Verify.arms``; their fingerprints come back with
+   :meth:`Dispatcher.on_partial_reference`): if they match the worker's own, the result
+   is used; if not, the whole job is rolled out again where it is trusted and the rules
+   above decide with that. A worker's first checks, the checks of an id that has been
+   impersonated and those of error results are always of every arm.
 9. **Workers of equal standing share the work**; quarantined or gone workers get none.
    With no usable worker the adapter waits (and fails after its own timeout).
 10. **One numeric class per run.** Roll-outs are bit-identical only between processes of
@@ -87,7 +93,9 @@ The rules, each tested in tests/bus/test_dispatch.py:
 
 What the dispatcher guarantees: the results it returns are the ones a correct worker
 computes (for a worker that lies consistently, always; for one that lies only
-sometimes after earning trust, each lie is caught with probability ``verify_rate``), in
+sometimes after earning trust, each lie is caught with probability ``verify_rate``, or
+``verify_rate`` x the share of a job's arms it touches when spot checks re-run
+``verify_arms`` of them), in
 index order; which worker ran which roll-out never changes them.
 """
 
@@ -115,6 +123,7 @@ __all__ = [
     "ArmShape",
     "Garbage",
     "ReferenceIn",
+    "PartialReferenceIn",
     "ReferenceFailed",
     "Tick",
     "Action",
@@ -147,6 +156,9 @@ class DispatchConfig:
         every worker, as before trust existed).
     verify_rate : float
         Share of a trusted worker's results checked afterwards, in [0, 1].
+    verify_arms : int
+        Arms of a job with arms that a spot check re-runs (rule 8); 0: every arm. A lie on
+        every arm is caught as often either way; one on a few arms less often.
     max_window : int
         Jobs in flight on one worker at most.
     probe_interval : float
@@ -165,6 +177,7 @@ class DispatchConfig:
     max_attempts: int = 5
     verify_first: int = 1
     verify_rate: float = 0.05
+    verify_arms: int = 1
     max_window: int = 16
     probe_interval: float = 10.0
     backup_tasks: bool = True
@@ -180,6 +193,8 @@ class DispatchConfig:
             raise UsageError(f"verify_first is {self.verify_first!r}, expected an integer >= 0")
         if not (0.0 <= self.verify_rate <= 1.0):
             raise UsageError(f"verify_rate is {self.verify_rate!r}, expected a share in [0, 1]")
+        if not (isinstance(self.verify_arms, int) and self.verify_arms >= 0):
+            raise UsageError(f"verify_arms is {self.verify_arms!r}, expected an integer >= 0 (0: every arm)")
         if not (isinstance(self.max_window, int) and self.max_window >= 1):
             raise UsageError(f"max_window is {self.max_window!r}, expected an integer >= 1")
         if not (math.isfinite(self.probe_interval) and self.probe_interval > 0):
@@ -297,6 +312,7 @@ class ResultIn:
     rollout_seconds: float = 0.0
     held_seconds: float = 0.0
     arms: tuple[ArmShape, ...] = ()
+    arm_fingerprints: tuple[str, ...] = ()  # a job with arms: each arm's roll-out's, in the job's order
 
 
 @dataclass(frozen=True)
@@ -319,6 +335,16 @@ class ReferenceIn:
 
 
 @dataclass(frozen=True)
+class PartialReferenceIn:
+    """The checker's roll-outs of some arms of job (batch, index), after a :class:`Verify`
+    with ``arms``: each arm's fingerprint."""
+
+    batch: int
+    index: int
+    fingerprints: dict[int, str]
+
+
+@dataclass(frozen=True)
 class ReferenceFailed:
     """The checker's roll-out of (batch, index) failed; ``batch`` None: the checker itself
     is gone or could not start."""
@@ -333,7 +359,7 @@ class Tick:
     """Time passed."""
 
 
-Event = WorkerUp | WorkerDown | CreditIn | ResultIn | Garbage | ReferenceIn | ReferenceFailed | Tick
+Event = WorkerUp | WorkerDown | CreditIn | ResultIn | Garbage | ReferenceIn | PartialReferenceIn | ReferenceFailed | Tick
 
 
 # ------------------------------------------------------------------------ actions
@@ -350,9 +376,11 @@ class Send:
 @dataclass(frozen=True)
 class Verify:
     """Roll out ``index`` where it is trusted (the learner's checker process) and report its
-    fingerprint with :meth:`Dispatcher.on_reference`."""
+    fingerprint with :meth:`Dispatcher.on_reference`; with ``arms`` (a spot check of some of
+    a job's arms), only those, each arm's fingerprint with :meth:`Dispatcher.on_partial_reference`."""
 
     index: int
+    arms: tuple[int, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -474,6 +502,7 @@ class _Held:
     backup: bool = False
     checking: bool = False  # a Verify of it is out
     alternatives: list = field(default_factory=list)  # other answers under the same id: [(fingerprint, result)]
+    arm_fingerprints: tuple[str, ...] = ()  # a job with arms: each arm's, in the job's order
 
 
 _SAMPLES = 7  # measurements per estimate (their median)
@@ -527,6 +556,8 @@ class Dispatcher:
         self._held: dict[int, _Held] = {}
         self._reference: dict[int, tuple[str, Any]] = {}
         self._verifying: set[int] = set()  # references asked for in this batch
+        self._partial: dict[int, dict[int, str]] = {}  # index -> {arm: fingerprint} of its spot check's arms
+        self._partial_asked: set[int] = set()  # spot checks of some arms asked for in this batch
         self._precheck_for: dict[str, int] = {}  # untrusted worker -> the roll-out checked ahead
         self._pending: list = []  # Verify actions made while sending
         self._backup_keys: set[tuple[int, int]] = set()
@@ -559,12 +590,15 @@ class Dispatcher:
             else:
                 actions = self.on_result(event.worker, event.batch, event.index, event.attempt, event.ok, event.error,
                                          event.fingerprint, event.result, now, event.rollout_seconds,
-                                         event.held_seconds)
+                                         event.held_seconds, event.arm_fingerprints)
         elif isinstance(event, Garbage):
             self.counts["rejected"] += 1
             actions = [Rejected(event.what, f"on {event.key}: {event.reason}")]
         elif isinstance(event, ReferenceIn):
             actions = self.on_reference(event.index, event.fingerprint, event.result, now) \
+                if event.batch == self.batch else []
+        elif isinstance(event, PartialReferenceIn):
+            actions = self.on_partial_reference(event.index, event.fingerprints, now) \
                 if event.batch == self.batch else []
         elif isinstance(event, ReferenceFailed):
             if event.batch is None:
@@ -704,6 +738,8 @@ class Dispatcher:
         self._held.clear()
         self._reference.clear()
         self._verifying.clear()
+        self._partial.clear()
+        self._partial_asked.clear()
         self._precheck_for.clear()
         self._pending = []
         self._backup_keys.clear()
@@ -748,11 +784,12 @@ class Dispatcher:
     # -------------------------------------------------------------- results
     def on_result(self, worker: str, batch: int, index: int, attempt: int, ok: bool, error: str,
                   fingerprint: str, result: Any, now: float, rollout_seconds: float = 0.0,
-                  held_seconds: float = 0.0) -> list:
+                  held_seconds: float = 0.0, arm_fingerprints: Sequence[str] = ()) -> list:
         """A result message from ``worker`` (already decoded and shape-checked by the adapter).
 
         ``fingerprint`` identifies the result's numbers (equal fingerprints, equal results);
-        ``result`` is what :meth:`results` returns for it.
+        ``result`` is what :meth:`results` returns for it; ``arm_fingerprints``, for a job
+        with arms, each arm's (what a spot check of some arms compares).
         """
         stats = self.workers.get(worker)
         key3 = (batch, index, attempt)
@@ -806,8 +843,12 @@ class Dispatcher:
             actions += self._check_next(worker)
         elif stats.trusted and (stats.spoofed or _fraction(self.config.seed, self.batch, index, worker)
                                 < self.config.verify_rate):
-            self._held[index] = _Held(worker, attempt, fingerprint, result, backup, checking=True)
-            actions += self._settle(index) if index in self._reference else self._verify(index)
+            self._held[index] = _Held(worker, attempt, fingerprint, result, backup, checking=True,
+                                      arm_fingerprints=tuple(arm_fingerprints))
+            if index in self._reference or stats.spoofed or not self._spot_arms(index):
+                actions += self._settle(index) if index in self._reference else self._verify(index)
+            else:
+                actions += self._settle_partial(index) if index in self._partial else self._verify_partial(index)
         else:
             self._accept(index, worker, result, backup, key=(attempt, fingerprint))
         return actions + self._dispatch(now)
@@ -818,6 +859,14 @@ class Dispatcher:
             return []
         self._reference[index] = (fingerprint, result)
         return self._settle(index) + self._settle_claims(index) + self._dispatch(now)
+
+    def on_partial_reference(self, index: int, fingerprints: dict[int, str], now: float) -> list:
+        """The trusted re-computation of some arms of job ``index`` (after a :class:`Verify`
+        with ``arms``): each arm's fingerprint."""
+        if self.batch is None or not 0 <= index < self._n:
+            return []
+        self._partial[index] = dict(fingerprints)
+        return self._settle_partial(index) + self._dispatch(now)
 
     def on_reference_failed(self, index: int, message: str, now: float) -> list:
         """The learner's own roll-out of ``index`` failed (or could not be computed): the run
@@ -855,6 +904,44 @@ class Dispatcher:
         self.counts["verified"] += 1
         return [Verify(index)]
 
+    def _spot_arms(self, index: int) -> tuple[int, ...]:
+        """The arms a spot check of job ``index`` re-runs (rule 8), drawn with the secret
+        seed; () when it re-runs them all (a job of ``verify_arms`` arms or fewer)."""
+        arms, k = self._arms[index], self.config.verify_arms
+        if k <= 0 or len(arms) <= k:
+            return ()
+        order = sorted(range(len(arms)), key=lambda j: _fraction(self.config.seed, self.batch, index, "arm", j))
+        return tuple(sorted(arms[j] for j in order[:k]))
+
+    def _verify_partial(self, index: int) -> list:
+        """Ask for the spot check of some of job ``index``'s arms once per batch (none if
+        asked, known, or its whole reference is)."""
+        if index in self._partial_asked or index in self._reference or index in self._verifying:
+            return []
+        self._partial_asked.add(index)
+        self.counts["verified"] += 1
+        return [Verify(index, self._spot_arms(index))]
+
+    def _settle_partial(self, index: int) -> list:
+        """Compare the held result of ``index`` with its spot check's arms: use it if they
+        match; if not, ask for the whole job's reference, with which :meth:`_settle` decides."""
+        held = self._held.get(index)
+        if held is None or not held.checking:
+            return []
+        if index in self._reference:  # the whole reference came (another check asked for it)
+            return self._settle(index)
+        partial = self._partial.get(index)
+        if partial is None:
+            return []  # its arms are still being rolled out
+        position = {arm: j for j, arm in enumerate(self._arms[index])}
+        same = len(held.arm_fingerprints) == len(position) and all(
+            arm in position and held.arm_fingerprints[position[arm]] == fp for arm, fp in partial.items())
+        if not same or held.alternatives or self.workers[held.worker].spoofed:
+            return self._verify(index)  # the whole job, where it is trusted: the full rules decide
+        del self._held[index]
+        self._accept(index, held.worker, held.result, held.backup, key=(held.attempt, held.fingerprint))
+        return self._passed(held)
+
     def _precheck(self, worker: str, stats: WorkerStats, index: int) -> None:
         """Start now the check its result will need (rule 8), so that the reference is
         computed while the worker computes and the result is not held waiting for it."""
@@ -866,6 +953,9 @@ class Dispatcher:
             self._precheck_for[worker] = index
         elif not (stats.trusted and (stats.spoofed or _fraction(self.config.seed, self.batch, index, worker)
                                      < self.config.verify_rate)):
+            return
+        elif not stats.spoofed and self._spot_arms(index):
+            self._pending += self._verify_partial(index)
             return
         self._pending += self._verify(index)
 
