@@ -41,6 +41,11 @@ from multiprocessing.connection import Connection
 from typing import Any
 
 import skillbus  # noqa: F401  (pins the floating point before numpy loads: this is the child's entry too)
+
+# isort: split
+
+import numpy as np
+
 from skillbus.bus.rollout_messages import Credit, Job, Result
 from skillbus.bus.rollout_wire import arms_from_message, from_message
 from skillbus.bus.schema import MessageError
@@ -133,9 +138,14 @@ def _child_main(argv: list[str] | None = None) -> int:
         conn.send(("check_failed", None, f"the learner's checker: {exc}"))
         return 1
     conn.send(("hello", None, describe()))
-    if warm:  # built now (about 0.3-0.6 s each), not when the first check is waited for
+    if warm:  # built now (about 0.1-0.6 s each), not when the first check is waited for
         for sim in (task.arms or (task.sim,))[:MAX_SIMULATORS]:  # an ensemble's jobs carry its arms
             simulator(sim)
+        # And one roll-out: a process's first costs about 1 s more than the next ones (46 ms on
+        # paper_5_1_robust's arms), which the first check would take from the workers' cores.
+        still = np.repeat(np.asarray(task.skill.start, dtype=float), task.promp.n_basis)
+        with contextlib.suppress(Exception):  # a warm-up only: a real check reports its own failure
+            rollout(task.on_arm(task.arms[0]) if task.arms else task, still)
     conn.send(("ready", None, None))
     while True:
         try:
