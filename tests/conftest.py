@@ -41,7 +41,7 @@ def wait_for(predicate, timeout: float, what: str, interval: float = 0.05):
 # here counts as quick; a stale number costs time, never a result; a key that names no
 # file is refused at collection.
 FILE_SECONDS = {
-    "test_distributed.py": 194, "bus/test_arms.py": 68, "learn/test_overlap.py": 88, "runs/test_viz_viewers.py": 84,
+    "test_distributed.py": 194, "bus/test_arms.py": 76, "learn/test_overlap.py": 88, "runs/test_viz_viewers.py": 84,
     "learn/test_resume.py": 78, "bus/test_soak.py": 71, "deploy/test_roles.py": 105, "test_fuzz.py": 64,
     "test_wan.py": 59, "task/test_cartesian.py": 56, "services/test_recorder.py": 54, "runs/test_viz.py": 52,
     "bus/test_trust.py": 43, "learn/test_learning.py": 40, "services/test_robustness.py": 27,

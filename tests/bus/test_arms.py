@@ -430,7 +430,8 @@ def test_a_worker_lying_on_one_arm_of_a_job_is_quarantined_and_changes_nothing(s
 
 
 @pytest.mark.processes
-def test_spot_checks_rerun_one_arm_of_a_job_and_catch_a_trusted_worker_that_turns_to_lying(services):
+@pytest.mark.parametrize("remote", [False, True], ids=["local-checker", "remote-checker"])
+def test_spot_checks_rerun_one_arm_of_a_job_and_catch_a_trusted_worker_that_turns_to_lying(services, remote):
     """Every result spot-checked (verify_rate 1) on jobs of 3 arms: an honest worker's are
     checked on one arm each (the checker rolls out a third of what the workers do) and used;
     a worker that answers its first (fully checked) job right and then lies on every arm is
@@ -443,13 +444,16 @@ def test_spot_checks_rerun_one_arm_of_a_job_and_catch_a_trusted_worker_that_turn
     task = parse_task(ensemble_source(6, n_rollouts=4))
     endpoint = services.router()
     services.worker("honest")
+    if remote:  # a `skillbus checker` answering on the bus (learn --checker ID)
+        services.checker("ref-spot")
     liar = _Liar(endpoint, task, honest_first=1, every_arm=True)
     session = open_session(TransportConfig(connect=(endpoint,)))
     try:
         weights = imitate(task, task_demos(task)).mean + 1e-3 * np.random.default_rng(3).standard_normal((4, task.n_weights))
         expected = InProcessEvaluator().evaluate(task, weights)
         status = Status.initial("spot", task.name, "pi2", state="running")
-        evaluator = BusEvaluator(session, "spot", task, BusConfig(verify_rate=1.0), status)
+        evaluator = BusEvaluator(session, "spot", task,
+                                 BusConfig(verify_rate=1.0, checker="ref-spot" if remote else None), status)
         asked: list[tuple[int, ...]] = []
         check = evaluator._checker.check
 
