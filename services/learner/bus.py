@@ -67,7 +67,7 @@ from skillbus.bus.wire import decode, encode
 from skillbus.errors import SkillbusError, UsageError
 from skillbus.fpenv import numeric_class as own_numeric_class
 from skillbus.learn.loop import keep_flags
-from skillbus.learn.rollout import RolloutResult, arms_fingerprint, fingerprint
+from skillbus.learn.rollout import RolloutResult, arms_fingerprint, arms_fingerprint_of, fingerprint
 from skillbus.robot.model import N_JOINTS
 from skillbus.task.spec import Task
 
@@ -637,11 +637,13 @@ class BusEvaluator:
             rolled = arms_from_message(result) if result.arms else from_message(result)
         arms = tuple(ArmShape(a.arm, tuple(a.per_step.shape), tuple(a.via_point_error.shape),
                               a.execution is not None) for a in result.arms)
+        # Each arm's fingerprint once: the job's is made of them, and a spot check compares them.
+        per_arm = tuple(fingerprint(r) for r in rolled) if isinstance(rolled, tuple) else ()
+        job_fp = "" if rolled is None else arms_fingerprint_of(per_arm) if per_arm else _fingerprint(rolled)
         return ResultIn(result.run_id, result.worker_id, result.batch, result.index, result.attempt, result.ok,
                         result.error, tuple(result.per_step.shape), tuple(result.via_point_error.shape),
-                        result.execution is not None, _fingerprint(rolled) if rolled is not None else "", rolled,
-                        result.rollout_seconds, result.held_seconds, arms,
-                        tuple(fingerprint(r) for r in rolled) if isinstance(rolled, tuple) else ())
+                        result.execution is not None, job_fp, rolled, result.rollout_seconds, result.held_seconds,
+                        arms, per_arm)
 
 
 def _fingerprint(outcome: RolloutResult | tuple[RolloutResult, ...]) -> str:

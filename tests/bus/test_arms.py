@@ -40,7 +40,7 @@ from skillbus.bus.transport import TransportConfig, keys, open_session, put, sub
 from skillbus.bus.wire import decode, encode
 from skillbus.fpenv import numeric_class
 from skillbus.learn.loop import imitate, learn, task_demos
-from skillbus.learn.rollout import RolloutResult, arms_fingerprint, fingerprint, rollout
+from skillbus.learn.rollout import RolloutResult, arms_fingerprint, arms_fingerprint_of, fingerprint, rollout
 from skillbus.robot.profiles import ProtectiveStop
 from skillbus.task.costs import CostResult
 from skillbus.task.spec import parse_task
@@ -118,6 +118,7 @@ def test_a_result_with_arms_round_trips_bit_for_bit_and_its_fingerprint_covers_e
     assert [fingerprint(r) for r in again] == [fingerprint(r) for r in rolled]
     assert again[1].stop == rolled[1].stop and again[0].stop is None
     assert arms_fingerprint(again) == arms_fingerprint(rolled)
+    assert arms_fingerprint_of([fingerprint(r) for r in rolled]) == arms_fingerprint(rolled)  # the learner's way
     # One arm a bit off changes the job's fingerprint; so does another order of the arms.
     off = dataclasses.replace(rolled[2], tracking_error=np.nextafter(rolled[2].tracking_error, 1.0))
     assert arms_fingerprint([*rolled[:2], off]) != arms_fingerprint(rolled)

@@ -32,6 +32,7 @@ _FACE = {
     "RolloutResult": "rollout",
     "TaskCheck": "check",
     "arms_fingerprint": "rollout",
+    "arms_fingerprint_of": "rollout",
     "check_finite": "rollout",
     "check_task": "check",
     "combine": "ensemble",

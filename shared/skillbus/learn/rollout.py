@@ -30,7 +30,7 @@ from skillbus.task.costs import CostResult, via_point_cost
 from skillbus.task.spec import Task
 
 __all__ = ["RolloutResult", "Solver", "rollout", "commanded_trajectory", "simulator", "fingerprint",
-           "arms_fingerprint", "check_finite"]
+           "arms_fingerprint", "arms_fingerprint_of", "check_finite"]
 
 _SIMULATORS: OrderedDict[SimConfig, UR5Sim] = OrderedDict()
 #: Simulators a process keeps (an ensemble's arms each need one, ~140 MB each on a UR
@@ -113,9 +113,14 @@ def fingerprint(r: RolloutResult) -> str:
 def arms_fingerprint(arms: Sequence[RolloutResult]) -> str:
     """SHA-256 of the roll-outs of one weight vector on several arms (a job with arms), in
     their order: each arm's :func:`fingerprint`; equal fingerprints, bit-identical arms."""
+    return arms_fingerprint_of([fingerprint(r) for r in arms])
+
+
+def arms_fingerprint_of(fingerprints: Sequence[str]) -> str:
+    """:func:`arms_fingerprint` from the arms' own fingerprints, for a caller that has them."""
     h = hashlib.sha256(b"arms")
-    for r in arms:
-        h.update(fingerprint(r).encode())
+    for f in fingerprints:
+        h.update(f.encode())
     return h.hexdigest()
 
 
