@@ -357,3 +357,13 @@ def test_a_lag_that_ends_on_its_bound_gives_a_range_a_task_takes(tmp_path):
     nominal = SimConfig(**{**profile_defaults("ur5-cb3"), **snippet["sim"]})
     arms = parse_uncertainty(snippet["uncertainty"], nominal).ensemble(nominal)
     assert all(0.0 <= a.tracking_lag <= 5e-3 + 1e-12 for a in arms)
+
+
+def test_the_command_line_names_the_default_fit_of_calibrate(capsys):
+    """`skillbus calibrate --help` names the fit calibrate() uses by default (the parser does
+    not import skillbus.calib, so the text is written out there)."""
+    from skillbus.calib import DEFAULT_FIT
+
+    with pytest.raises(SystemExit):
+        main(["calibrate", "--help"])
+    assert f"(default: {','.join(DEFAULT_FIT)};" in " ".join(capsys.readouterr().out.split())

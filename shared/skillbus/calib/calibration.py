@@ -366,9 +366,8 @@ def calibrate(recordings: Sequence[Recording], profile: str = "ur5-cb3", lookahe
                     lo_b / value if value > 0 else 0.0, hi_b / value if value > 0 else math.inf)
             elif name == "tracking_lag":  # ms added to the [sim] value, as the task file takes it
                 changes[name] = value
-                rng = ((RANGE_SE * -1e3 * se, RANGE_SE * 1e3 * se) if math.isfinite(se)
-                       else (1e3 * (lo_b - value), 1e3 * (hi_b - value)))  # not identified: the fit's range
-                rng = (max(rng[0], 1e3 * (lo_b - value)), min(rng[1], 1e3 * (hi_b - value)))  # within the fit's range
+                half = RANGE_SE * 1e3 * se if math.isfinite(se) else math.inf  # not identified: the fit's range
+                rng = (max(-half, 1e3 * (lo_b - value)), min(half, 1e3 * (hi_b - value)))
             elif not math.isfinite(se):  # not identified by the recordings: the whole valid range
                 changes[name] = value
                 rng = (lo_b, hi_b)

@@ -261,8 +261,8 @@ def fit_tracking(targets: Sequence[np.ndarray], actuals: Sequence[np.ndarray], c
     # A parameter at a bound, or one the recording does not move (a zero column: the payload
     # on a motion of the base alone), has no standard error (NaN); the others get theirs from
     # their own columns, so that one such parameter does not take the others' with it.
-    tol = np.array([BOUND_TOLERANCE[n] for n in names]) / unit
-    free = [i for i in range(p) if not _at_bound(result.x[i], lower[i], upper[i], tol[i]) and np.any(jac[:, i] != 0)]
+    free = [i for i, n in enumerate(names)
+            if bound_reached(n, float(result.x[i] * unit[i])) is None and np.any(jac[:, i] != 0)]
     cov = np.full((p, p), np.nan)
     if free:
         sub = jac[:, free]
@@ -293,11 +293,6 @@ BOUND_TOLERANCE: dict[str, float] = {"payload_mass": 1e-4, "friction_scale": 1e-
                                      "tracking_lag": 1e-7}
 
 
-def _at_bound(value: float, lower: float, upper: float, tol: float) -> bool:
-    """``value`` within ``tol`` of a bound of the fit."""
-    return abs(value - lower) <= tol or abs(upper - value) <= tol
-
-
 def fit_bounds(name: str) -> tuple[float, float]:
     """The bounds the joint-loop fit searches ``name`` in, in its own (SI) units."""
     lower, upper = PARAMETERS[name]
@@ -308,9 +303,12 @@ def bound_reached(name: str, value: float) -> float | None:
     """The bound of the fit ``value`` of ``name`` ended on (as :func:`fit_tracking` tells
     it: no standard error there), or None."""
     lower, upper = fit_bounds(name)
-    if not _at_bound(value, lower, upper, BOUND_TOLERANCE[name]):
-        return None
-    return lower if abs(value - lower) <= abs(upper - value) else upper
+    tol = BOUND_TOLERANCE[name]
+    if value - lower <= tol:
+        return lower
+    if upper - value <= tol:
+        return upper
+    return None
 
 
 def _lag1_autocorrelation(residuals: Sequence[np.ndarray]) -> float:

@@ -85,13 +85,12 @@ _BOUNDS = {
     "payload_declared_error": (-10.0, 10.0),
 }
 MAX_ARMS = 64
+_KEYS = frozenset({"arms", "seed", "objective", "alpha", "correction", "corners", *PARAMETERS})
 
 
 def valid_range(name: str) -> tuple[float, float]:
     """The bounds a range of parameter ``name`` must lie within (in the table's units)."""
     return _BOUNDS[name]
-
-_KEYS = frozenset({"arms", "seed", "objective", "alpha", "correction", "corners", *PARAMETERS})
 
 
 @dataclass(frozen=True)
