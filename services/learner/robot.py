@@ -71,8 +71,6 @@ class _Incomplete(Exception):
     """An execution that completed, whose recording lost samples: it may be made again."""
 
 
-
-
 @dataclass(frozen=True)
 class RobotConfig:
     """A run on a physical arm.

@@ -66,8 +66,6 @@ __all__ = ["ROBOT", "RobotConfig", "add_arguments", "config_from_args", "run", "
 log = logging.getLogger("skillbus.robot")
 
 ROBOT = Role("robot", keys.robot, keys.robot_job, keys.robot_result, keys.robot_credit)
-#: How an error result starts when the arm executed the skill but its recording lost RTDE
-#: samples (a starved robot PC): the one error a learner may answer by sending the job again.
 
 
 @dataclass(frozen=True)

@@ -845,7 +845,7 @@ class Dispatcher:
                                 < self.config.verify_rate):
             self._held[index] = _Held(worker, attempt, fingerprint, result, backup, checking=True,
                                       arm_fingerprints=tuple(arm_fingerprints))
-            if index in self._reference or stats.spoofed or not self._spot_arms(index):
+            if index in self._reference or not self._spot_checks_some_arms(index, stats):
                 actions += self._settle(index) if index in self._reference else self._verify(index)
             else:
                 actions += self._settle_partial(index) if index in self._partial else self._verify_partial(index)
@@ -913,6 +913,11 @@ class Dispatcher:
         order = sorted(range(len(arms)), key=lambda j: _fraction(self.config.seed, self.batch, index, "arm", j))
         return tuple(sorted(arms[j] for j in order[:k]))
 
+    def _spot_checks_some_arms(self, index: int, stats: WorkerStats) -> bool:
+        """Whether a spot check of this (trusted) worker's job ``index`` re-runs only some of
+        its arms: not for an id another session answers under, nor a job of few arms."""
+        return not stats.spoofed and bool(self._spot_arms(index))
+
     def _verify_partial(self, index: int) -> list:
         """Ask for the spot check of some of job ``index``'s arms once per batch (none if
         asked, known, or its whole reference is)."""
@@ -954,7 +959,7 @@ class Dispatcher:
         elif not (stats.trusted and (stats.spoofed or _fraction(self.config.seed, self.batch, index, worker)
                                      < self.config.verify_rate)):
             return
-        elif not stats.spoofed and self._spot_arms(index):
+        elif self._spot_checks_some_arms(index, stats):
             self._pending += self._verify_partial(index)
             return
         self._pending += self._verify(index)

@@ -347,7 +347,7 @@ class ILC:
             self.joint_previous = np.array([[math.nan, math.nan] if p is None else p for p in joints["previous"]],
                                            dtype=float)
             self.joint_frozen = np.array(joints["frozen"], dtype=bool)
-        if self.passage == "uniform":
+        elif self.passage == "uniform":
             passage = state["passage"]
             self.scale_index = int(passage["scale_index"])
             self.steps_at_scale = int(passage["steps_at_scale"])
