@@ -13,7 +13,8 @@ execution, in order (docs/robot.md, "The arm as a roll-out worker"):
    actual_qd, safety_mode, robot_mode, runtime_state, speed_scaling), started
    ``record_lead`` s before the stream;
 5. the servoJ stream at the task's rate with the task's lookahead and gain, as the
-   exported ur-rtde script streams it, then ``settle`` s of the arm at rest;
+   exported ur-rtde script streams it, then ``settle`` s of the arm held at the last pose
+   (servoJ to it each period);
 6. servoStop, stopScript, and the recording turned into an execution recording
    (skillbus.runs.execution) that names the run and the job.
 
@@ -57,6 +58,7 @@ from skillbus.runs.execution import (
     RUNTIME_STATES,
     SAFETY_MODES,
     SAFETY_NORMAL,
+    START_WINDOW,
     ExecutionRecording,
     read_execution,
     write_execution,
@@ -104,9 +106,15 @@ class ArmConfig:
     record_lead : float
         s the recording runs, the arm at rest at the first pose, before the first servoJ.
     settle : float
-        s recorded after the last servoJ, the arm coming to rest at the last pose.
+        s recorded after the skill's last servoJ, the last pose commanded each period while
+        the arm comes to rest there.
     recordings : Path
         Folder where every execution recording is kept (the learner keeps its own copy).
+    max_servoj_gap : float, optional
+        s that two servoJ of a stream may be apart (None: 2.5 control periods). A robot PC
+        that falls further behind makes the controller hold a stale target and then jump
+        to the late one: the arm does not execute the skill's timing, and the execution is
+        not learned from (:meth:`URArm.late_stream`).
     """
 
     host: str
@@ -114,6 +122,7 @@ class ArmConfig:
     record_lead: float = 0.1
     settle: float = 0.25
     recordings: Path = field(default_factory=lambda: Path("robot-recordings"))
+    max_servoj_gap: float | None = None
 
     def __post_init__(self) -> None:
         from skillbus.errors import UsageError
@@ -123,6 +132,9 @@ class ArmConfig:
         for name in ("record_lead", "settle"):
             if not 0 <= getattr(self, name) <= 5:
                 raise UsageError(f"{name} is {getattr(self, name)!r}, expected 0 to 5 s")
+        if self.max_servoj_gap is not None and not 0 < self.max_servoj_gap <= 10:
+            raise UsageError(f"--max-servoj-gap is {1e3 * self.max_servoj_gap!r} ms, expected more than 0 and at "
+                             "most 10000 ms")
 
 
 @dataclass(frozen=True)
@@ -140,7 +152,8 @@ class Executed:
     recording : ExecutionRecording or None
         Its contents, read back.
     seconds : dict
-        Wall time of the parts: connect, movej, stream, settle, finish (s).
+        Wall time of the parts: connect, movej, stream, settle, finish (s), and
+        ``longest_servoj_gap``, the longest time between two servoJ of the stream (s).
     """
 
     error: str
@@ -215,9 +228,14 @@ class URArm:
             run["recording"] = True
             time.sleep(cfg.record_lead)
             run["outcome"] = "interrupted during the stream"
+            gap, sent = 0.0, None  # the longest time between two servoJ of the stream
             for k, q in enumerate(q_cmd):
                 t0 = control.initPeriod()
-                if not self._call(control.servoJ, q.tolist(), 0.0, 0.0, dt, lookahead, gain):
+                ok = self._call(control.servoJ, q.tolist(), 0.0, 0.0, dt, lookahead, gain)
+                now = time.perf_counter()
+                gap, sent = (gap if sent is None else max(gap, now - sent)), now
+                seconds["longest_servoj_gap"] = gap
+                if not ok:
                     run["outcome"] = f"servoJ refused at sample {k} (t = {k * dt:.3f} s)"
                     error = self._cause(receive, control, f"servoJ refused at t = {k * dt:.3f} s of the skill")
                     break
@@ -239,6 +257,8 @@ class URArm:
                     # is refused: then the stop is the cause, not the slider.
                     problem = self._state_problem(receive)
                     if problem and not problem.startswith("speed scaling"):
+                        run["outcome"] = (f"{problem.split(':', 1)[0]} at sample {k} (t = {k * dt:.3f} s, speed "
+                                          f"scaling {scaling:.3g})")
                         error = f"{problem} (speed scaling {scaling:.3g} at t = {k * dt:.3f} s of the skill)"
                     break
                 control.waitPeriod(t0)
@@ -246,8 +266,13 @@ class URArm:
             clock = time.perf_counter()
             if not error:
                 run["outcome"] = "interrupted while settling"
+                # The last pose goes on being commanded each period, as the controller holds it
+                # anyway: the settle is a stream too, never a stream whose next command is late.
+                last = q_cmd[-1].tolist()
                 for _ in range(int(round(cfg.settle * rate))):
                     t0 = control.initPeriod()
+                    if not self._call(control.servoJ, last, 0.0, 0.0, dt, lookahead, gain):
+                        break  # a stop while settling: named just below
                     control.waitPeriod(t0)
                 problem = self._state_problem(receive)
                 if problem:
@@ -271,6 +296,17 @@ class URArm:
         with contextlib.suppress(OSError):
             os.remove(rtde_file)
         return Executed(error, path, recording, seconds)
+
+    def late_stream(self, done: Executed, rate: float) -> str:
+        """Why a completed execution's stream was too late to learn from ("" when it was not):
+        two servoJ further apart than ``max_servoj_gap``."""
+        gap = done.seconds.get("longest_servoj_gap", 0.0)
+        limit = 2.5 / rate if self.config.max_servoj_gap is None else self.config.max_servoj_gap
+        if gap <= limit:
+            return ""
+        return (f"the robot PC sent two servoJ {1e3 * gap:.1f} ms apart, expected at most {1e3 * limit:.1f} ms "
+                f"(--max-servoj-gap; the stream's period is {1e3 / rate:.1f} ms): the controller held a stale "
+                "target meanwhile, so the arm did not execute the skill's timing (a starved robot PC)")
 
     # ------------------------------------------------------------ helpers
     @staticmethod
@@ -368,7 +404,7 @@ class URArm:
         write_execution(
             path,
             {**header, "export_rate": repr(float(rate)), "lookahead": repr(float(lookahead)),
-             "gain": repr(float(gain)), "skill_duration": repr((n - 1) / rate), "skill_start": repr(float(data[0, 0])),
+             "gain": repr(float(gain)), "skill_duration": repr((n - 1) / rate), "skill_start": repr(float(run["start"])),
              "streamed": run["streamed"], "outcome": " ".join(str(run["outcome"]).split())},
             data[:, 0], data[:, 1:1 + j], data[:, 1 + j:1 + 2 * j], data[:, 1 + 2 * j:1 + 3 * j],
             data[:, -4].astype(int), data[:, -3].astype(int), data[:, -2].astype(int), data[:, -1],
@@ -378,8 +414,9 @@ class URArm:
 
 
 def _recorded_rows(path: Path, start: float | None) -> list[list[float]]:
-    """COLUMNS of each package ur_rtde recorded in ``path``, from the skill's start on
-    (a cut last line, written as the recorder stopped, is left out)."""
+    """COLUMNS of each package ur_rtde recorded in ``path``, from START_WINDOW s before the
+    skill's start stamp on (the stamp may be that much off; a cut last line, written as
+    the recorder stopped, is left out)."""
     if start is None or not path.exists():
         return []
     rows = []
@@ -399,6 +436,6 @@ def _recorded_rows(path: Path, start: float | None) -> list[list[float]]:
                 row = [float(values[i]) for i in order]
             except ValueError:
                 continue
-            if row[0] >= start - 1e-6:
+            if row[0] >= start - START_WINDOW - 1e-6:
                 rows.append(row)
     return rows

@@ -27,8 +27,10 @@ Rules:
   speed scaling below 1, a lost connection) is answered with an error result naming the
   cause (and the recording of what the arm did), never retried: the learner stops, and
   the run is resumed once the arm is recovered (docs/robot.md). An execution that
-  completed but whose recording lost RTDE samples is answered with an error that starts
-  with "incomplete recording": the arm is fine, and the learner may send it again.
+  completed but whose recording lost RTDE samples, or whose servoJ were sent further
+  apart than ``--max-servoj-gap`` (the controller held a stale target), is answered with
+  an error that starts with "incomplete recording": the arm is fine, and the learner may
+  send it again.
 """
 
 from __future__ import annotations
@@ -92,6 +94,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="moveJ to the start at this share of the joint speed and acceleration limits (default 0.1)")
     parser.add_argument("--recordings", type=Path, default=Path("robot-recordings"),
                         help="folder that keeps every execution recording (default ./robot-recordings)")
+    parser.add_argument("--max-servoj-gap", type=float, default=None, metavar="MS",
+                        help="ms two servoJ of a stream may be apart; a later one made the controller hold a stale "
+                             "target, and the execution is sent again (default: 2.5 periods of the task's rate)")
     parser.add_argument("--credit-interval", type=float, default=0.5, help="seconds between idle credits")
     add_ready_file_arg(parser, "the robot worker serves (its job subscriber and liveliness token declared)")
     add_transport_args(parser)
@@ -103,7 +108,9 @@ def config_from_args(args: argparse.Namespace) -> RobotConfig:
         raise UsageError(f"--id is {robot_id!r}, expected 1-128 letters, digits, '-', '_' or '.'")
     worker = WorkerConfig(transport=transport_from_args(args), processes=1, credit_interval=args.credit_interval,
                           log_level=args.log_level.upper(), slots=1, ready_file=args.ready_file)
-    arm = ArmConfig(host=args.robot_ip, speed_fraction=args.speed_fraction, recordings=args.recordings)
+    gap = None if args.max_servoj_gap is None else args.max_servoj_gap / 1e3
+    arm = ArmConfig(host=args.robot_ip, speed_fraction=args.speed_fraction, recordings=args.recordings,
+                    max_servoj_gap=gap)
     return RobotConfig(worker=worker, arm=arm, robot_id=robot_id, explore=args.explore, yes=args.yes)
 
 
@@ -188,8 +195,10 @@ class _Robot(_Worker):
             return self._error(job, done.error, recording)
         assert done.recording is not None
         problems = recording_problems(done.recording, task.skill.duration, sim.control_rate)
-        if problems:  # e.g. RTDE packages lost on a starved robot PC: not learned from
-            return self._error(job, f"{INCOMPLETE_RECORDING}: the execution completed, but its recording cannot be learned "
+        late = self.arm.late_stream(done, sim.control_rate)
+        problems += [late] if late else []
+        if problems:  # RTDE packages lost, or servoJ sent late, on a starved robot PC: not learned from
+            return self._error(job, f"{INCOMPLETE_RECORDING}: the execution completed, but it cannot be learned "
                                     "from: " + "; ".join(problems), recording)
         try:
             rolled, offset = executed_rollout(task, job.weights, done.recording)
@@ -198,7 +207,8 @@ class _Robot(_Worker):
             return self._error(job, f"the execution cannot be costed: {exc}", recording)
         log.info("job %s/%d/%d/%d executed: via-point error %.3g rad, start offset %+.0f ms, %s", job.run_id,
                  job.batch, job.index, job.attempt, rolled.cost.max_via_point_error, 1e3 * offset,
-                 ", ".join(f"{k} {v:.2f} s" for k, v in done.seconds.items()))
+                 ", ".join(f"{k} {v:.2f} s" if k != "longest_servoj_gap" else f"servoJ gaps up to {1e3 * v:.1f} ms"
+                           for k, v in done.seconds.items()))
         message = to_message(rolled, job.run_id, job.batch, job.index, job.attempt, self.worker_id)
         return dataclasses.replace(message, recording=recording)
 

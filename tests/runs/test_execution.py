@@ -27,6 +27,7 @@ from skillbus.learn.rollout import rollout
 from skillbus.runs.execution import (
     COLUMNS,
     HEADER_KEYS,
+    START_WINDOW,
     ExecutionError,
     executed_on_grid,
     execution_problems,
@@ -262,7 +263,12 @@ def test_the_exported_script_records_its_execution_and_the_step_reads_it(runs, t
     # of that policy does (up to the joint-loop gains the emulator takes from the start pose, not the path),
     # once the recording's start is lined up with the command (its first stamp is a cycle or two old here).
     executed = meta["from_execution"]
-    cycles = executed["start_offset"] * task.sim.control_rate  # how old the first stamp was: timing, 1 or 2 here
-    assert round(cycles) == pytest.approx(cycles, abs=1e-6) and 0 <= round(cycles) <= 3
+    # How old the first stamp was: timing, 1 to 3 cycles here (once -1 with the suite on both cores).
+    cycles = executed["start_offset"] * task.sim.control_rate
+    assert round(cycles) == pytest.approx(cycles, abs=1e-6) and abs(round(cycles)) <= START_WINDOW * task.sim.control_rate
+    # The recording keeps the samples of START_WINDOW before the stamp, as the robot worker's does.
+    assert got.skill_time[0] < 0
+    program = (Path(__file__).resolve().parents[2] / "shared/skillbus/runs/export/ur_rtde_program.py").read_text()
+    assert f"RECORD_BEFORE = {START_WINDOW!r}\n" in program
     simulated = rollout(task, RunFolder(run1).read_result()["weights"]).cost.max_via_point_error
     assert abs(executed["via_point_error"] - simulated) < 5e-4, (executed["via_point_error"], simulated)

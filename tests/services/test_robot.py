@@ -59,10 +59,15 @@ def _complete(executions: list[dict]) -> list[dict]:
     return [e for e in executions if e["ok"]]
 
 
+#: ms: the emulator waits up to 2 s for a stream's late servoJ (lockstep), so only a longer gap changes the
+#: motion there; a real controller does not wait (the default, 2.5 periods).
+EMULATOR_SERVOJ_GAP = "1500"
+
+
 def _robot(s: Services, host: str, tmp: Path, *extra: str, name: str = "robot") -> None:
     s.start_service("robot", "--robot-ip", host, "--id", "ur5-emu", "--recordings", str(tmp / "robot-recordings"),
-                    "--speed-fraction", "0.5", *extra, "--connect", s.endpoint or "", name=name,
-                    what="the robot worker to serve", timeout=60)
+                    "--speed-fraction", "0.5", "--max-servoj-gap", EMULATOR_SERVOJ_GAP, *extra,
+                    "--connect", s.endpoint or "", name=name, what="the robot worker to serve", timeout=60)
 
 
 def test_ilc_on_an_emulated_arm_with_hidden_parameters_reaches_the_tolerance_within_three_executions(sim_run,
@@ -89,7 +94,7 @@ def test_ilc_on_an_emulated_arm_with_hidden_parameters_reaches_the_tolerance_wit
     # One execution per policy (ILC's batch and curve row are one execution): 3 for 2 updates, no retry.
     assert len(executions) == 3 and _servo_streams(log) == len(everything)
     assert errors[0] > TOLERANCE  # the simulated skill misses on this arm
-    assert min(errors) <= TOLERANCE and errors[-1] <= TOLERANCE, errors
+    assert min(errors) <= TOLERANCE and errors[-1] <= TOLERANCE, (errors, (tmp_path / "robot.log").read_text()[-3000:])
     curve = folder.read_curve()
     np.testing.assert_array_equal(curve["via_point_error"], errors)
     assert meta["final"]["via_point_error"] == errors[-1] and "robot ur5-emu" in meta["final"]["evaluated_on"]
@@ -173,7 +178,10 @@ def test_a_protective_stop_ends_the_run_naming_it_and_the_run_resumes_once_the_a
         (entry,) = RunFolder(out).read_executions()
         assert not entry["ok"] and "protective stop" in entry["error"]
         partial = read_execution(RunFolder(out).executions_path / entry["recording"])  # what the arm did, kept
-        assert partial.header["outcome"].startswith("servoJ refused") and 3 in set(partial.safety_mode.tolist())
+        # The stop shows as the refused servoJ, or a cycle earlier as RTDE's speed scaling dropping to 0.
+        outcome = partial.header["outcome"]
+        assert outcome.startswith(("servoJ refused", "protective stop at sample")), outcome
+        assert 3 in set(partial.safety_mode.tolist())
         # The arm recovered: the same controller address, its usual limits.
         with start_ur_emulator(tmp_path / "emulator2", host=host, **hidden) as emu:
             proc = s.cli("learn", "--resume", str(out), *learn, timeout=300)
@@ -208,3 +216,28 @@ def test_a_connection_dropped_mid_stream_ends_the_run_naming_it(sim_run, tmp_pat
     assert any("network dropped after servoJ 100" in e for e in log["errors"])
     (entry,) = RunFolder(out).read_executions()
     assert not entry["ok"] and "lost connection" in entry["error"]
+
+
+def test_a_stream_sent_late_is_not_learned_from_and_is_sent_again(sim_run, tmp_path):
+    """Two servoJ further apart than --max-servoj-gap (here 0.5 ms, under the 8 ms period, so every stream is
+    late): each execution completes, is kept, and is answered as not to be learned from, naming the gap; the
+    learner sends it again, and stops once its retries are spent."""
+    out = tmp_path / "on_arm"
+    with Services(tmp_path) as s:
+        s.router()
+        with start_ur_emulator(tmp_path / "emulator", profile="ur5-cb3") as emu:
+            _robot(s, emu.host, tmp_path, "--yes", "--max-servoj-gap", "0.5")
+            proc = s.cli("learn", "--robot-recording-retries", "1", "--robot", "ur5-emu", "--init", str(sim_run),
+                         "--updates", "1", "--out", str(out), "--no-progress", "--no-rerun",
+                         "--connect", s.endpoint or "", timeout=300)
+            assert proc.returncode != 0
+            assert "the execution was made 2 times" in proc.stderr, proc.stderr[-3000:]
+            assert _executions_started(s) == 2
+            log = emu.stop()
+    assert _servo_streams(log) == 2 and len(log["errors"]) == 0  # the arm itself was fine
+    executions = RunFolder(out).read_executions()
+    assert [e["ok"] for e in executions] == [False, False]
+    for e in executions:
+        assert e["error"].startswith("incomplete recording") and "servoJ" in e["error"], e["error"]
+        assert "ms apart, expected at most 0.5 ms (--max-servoj-gap" in e["error"], e["error"]
+        assert read_execution(RunFolder(out).executions_path / e["recording"]).header["outcome"] == "completed"

@@ -34,8 +34,9 @@ from skillbus.robot.profiles import PROFILES, STOP_REASONS, ProtectiveStop
 
 __all__ = ["INCOMPLETE_RECORDING", "ArmResult", "Credit", "Job", "Result", "Status", "TaskBlob"]
 
-#: How a robot worker's error result for an execution whose recording lost RTDE samples
-#: begins: the one error a learner makes again by itself (``learn --robot-recording-retries``).
+#: How a robot worker's error result for an execution that completed but cannot be learned
+#: from begins (its recording lost RTDE samples, or its servoJ were sent late): the one
+#: error a learner makes again by itself (``learn --robot-recording-retries``).
 INCOMPLETE_RECORDING = "incomplete recording"
 
 

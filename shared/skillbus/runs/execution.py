@@ -17,7 +17,8 @@ one row per RTDE sample at the control rate::
 
 The ``# key: value`` lines before the column header name the run and the export (the
 keys of :data:`HEADER_KEYS`); ``skill_start`` is the controller timestamp of the skill's
-t = 0, the RTDE sample read right after the first servoJ of the stream. The exported
+t = 0, the RTDE sample read right after the first servoJ of the stream; the samples
+start :data:`START_WINDOW` s before it (the stamp may be that much off). The exported
 ur-rtde script (:mod:`skillbus.runs.export.ur_rtde_program`) writes these files on the
 robot PC with its own few lines of code (it imports nothing of skillbus);
 :func:`write_execution` writes the same format here (a simulated execution, tests).
@@ -331,7 +332,7 @@ def recording_problems(rec: ExecutionRecording, duration: float, control_rate: f
     t = rec.skill_time
     # The skill's span (and the cycles its start may be off by, start_offset) is judged; the
     # settling after it is not: a program stopped once the arm rests at the last pose is fine.
-    judged = t <= duration + (START_CYCLES + 1) / control_rate + ON_GRID
+    judged = t <= duration + START_WINDOW + 1.0 / control_rate + ON_GRID
     for name, values, good, names in (("safety mode", rec.safety_mode, SAFETY_NORMAL, SAFETY_MODES),
                                       ("robot mode", rec.robot_mode, ROBOT_RUNNING, ROBOT_MODES),
                                       ("runtime state", rec.runtime_state, RUNTIME_PLAYING, RUNTIME_STATES)):
@@ -369,22 +370,28 @@ def recording_problems(rec: ExecutionRecording, duration: float, control_rate: f
     return problems
 
 
-#: Control cycles by which a recording's start may be off (:func:`start_offset`).
-START_CYCLES = 3
+#: s by which a recording's start stamp may be off either way (:func:`start_offset`); a
+#: recording keeps the RTDE samples of this long before the stamp too. The stamp read
+#: after the first servoJ was found 1 to 3 cycles old, and once a cycle new, on a loaded
+#: 2-core machine (125 Hz); 0.1 s is 12 cycles at 125 Hz, 50 at 500 Hz.
+START_WINDOW = 0.1
 
 
 def start_offset(rec: ExecutionRecording, expected_target: np.ndarray, t_grid: np.ndarray,
-                 max_cycles: int = START_CYCLES) -> float:
+                 max_cycles: int | None = None) -> float:
     """Seconds to add to ``skill_start`` so that the recorded target_q lines up with
     ``expected_target``, the controller's target for the exported command on ``t_grid``.
 
     ``skill_start`` is the timestamp ur_rtde's receive interface held just after the first
-    servoJ, which may be a controller cycle old. The offset is the whole number of control
-    cycles, within +-``max_cycles``, of least squared difference between the two targets
-    over the grid's interior; 0 on a tie (a recording stamped exactly keeps its times).
+    servoJ, which may be a few controller cycles old. The offset is the whole number of
+    control cycles, within +-``max_cycles`` (default :data:`START_WINDOW`), of least squared
+    difference between the two targets over the grid's interior; 0 on a tie (a recording
+    stamped exactly keeps its times).
     """
     t_grid = np.asarray(t_grid, dtype=float)
     dt = float(t_grid[1] - t_grid[0])
+    if max_cycles is None:
+        max_cycles = max(1, int(round(START_WINDOW / dt)))
     inner = t_grid[max_cycles: len(t_grid) - max_cycles]
     expected = np.asarray(expected_target, dtype=float)[max_cycles: len(t_grid) - max_cycles]
     t = rec.skill_time

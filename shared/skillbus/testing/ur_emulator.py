@@ -267,7 +267,10 @@ class EmulatorConfig:
     lockstep : bool
         A servoJ stream advances one cycle per servoJ period received (see the module).
     lockstep_timeout : float
-        Seconds a lockstep stream waits for its next command before it advances anyway.
+        Seconds a lockstep stream waits for its next command before it advances anyway:
+        longer than a test machine's stalls of its client (a starved 2-core CI host
+        stalled one by more than the former 0.25 s, and the arm then executed a
+        different motion than the commands in their order).
     settle_time : float
         Seconds the joint loop holds a finished motion's last target before the arm is
         taken at rest there.
@@ -294,7 +297,7 @@ class EmulatorConfig:
     start_q: tuple[float, ...] = (0.0, -1.5708, 1.5708, -1.5708, -1.5708, 0.0)
     servo_gain_path: np.ndarray | None = None
     lockstep: bool = True
-    lockstep_timeout: float = 0.25
+    lockstep_timeout: float = 2.0
     settle_time: float = 0.1
     log: Path | None = None
     ports: URPorts = field(default_factory=URPorts)

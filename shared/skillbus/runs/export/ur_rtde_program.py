@@ -51,6 +51,9 @@ TRAJECTORY = (
 RECORD_LEAD = 0.1
 #: s of RTDE samples recorded after the last servoJ: the arm settling at the last pose.
 SETTLE = 0.25
+#: s of RTDE samples kept before the skill's start stamp, which may be that much off
+#: (skillbus.runs.execution.START_WINDOW).
+RECORD_BEFORE = 0.1
 #: ur_rtde's RTDEReceiveInterface variables, and the recording's columns (RTDE's names).
 RECORD_VARIABLES = ["timestamp", "target_q", "actual_q", "actual_qd", "safety_mode", "robot_mode", "runtime_state",
                     "speed_scaling"]
@@ -121,8 +124,8 @@ def main(argv=None):
             print("servoJ(%s, 0.0, 0.0, %r, %r, %r)" % (fmt(q), dt, LOOKAHEAD, GAIN))
         print("servoStop(%r)" % STOP_DECELERATION)
         print("stopScript()")
-        print("recording: would be written to %s (every RTDE package from the first servoJ to %g s after the last)"
-              % (record, SETTLE))
+        print("recording: would be written to %s (every RTDE package from %g s before the first servoJ to %g s "
+              "after the last)" % (record, RECORD_BEFORE, SETTLE))
         print("dry run: nothing was sent")
         return 0
     try:
@@ -184,7 +187,7 @@ def main(argv=None):
         rtde_r.disconnect()
         rows = recorded_rows(rtde_file, run["start"]) if recording[0] else []
         if rows:
-            write_recording(record, rows, run["outcome"], run["streamed"])
+            write_recording(record, rows, run["start"], run["outcome"], run["streamed"])
             print("recording: %d samples written to %s" % (len(rows), record))
         if os.path.exists(rtde_file):
             os.remove(rtde_file)
@@ -198,7 +201,8 @@ def default_record_path():
 
 
 def recorded_rows(path, start):
-    """RECORD_COLUMNS of each package ur_rtde recorded in ``path``, from the skill's start on."""
+    """RECORD_COLUMNS of each package ur_rtde recorded in ``path``, from RECORD_BEFORE s before the
+    skill's start stamp on."""
     if start is None or not os.path.exists(path):
         return []
     rows = []
@@ -209,18 +213,18 @@ def recorded_rows(path, start):
             fields = line.strip().split(",")
             if len(fields) == len(names):
                 row = [float(fields[i]) for i in order]
-                if row[0] >= start - 1e-6:
+                if row[0] >= start - RECORD_BEFORE - 1e-6:
                     rows.append(row)
     return rows
 
 
-def write_recording(path, rows, outcome, streamed):
+def write_recording(path, rows, start, outcome, streamed):
     """The execution recording (docs/robot.md): '# key: value' lines naming the run, then RTDE's CSV."""
     header = (("format", "skillbus-execution"), ("version", 1), ("units", "rad"), ("run", RUN), ("run_path", RUN_PATH),
               ("task", TASK), ("task_digest", TASK_DIGEST), ("policy", POLICY), ("update", UPDATE),
               ("export_rate", repr(float(RATE))), ("time_scale", repr(float(TIME_SCALE))),
               ("lookahead", repr(float(LOOKAHEAD))), ("gain", repr(float(GAIN))),
-              ("skill_duration", repr((len(TRAJECTORY) - 1) / RATE)), ("skill_start", repr(float(rows[0][0]))),
+              ("skill_duration", repr((len(TRAJECTORY) - 1) / RATE)), ("skill_start", repr(float(start))),
               ("streamed", streamed), ("outcome", outcome))
     lines = ["# skillbus execution recording: " + DESCRIPTION]
     lines += ["# %s: %s" % (key, " ".join(str(value).split())) for key, value in header]
