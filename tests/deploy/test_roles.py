@@ -608,7 +608,12 @@ def test_a_physical_arm_in_its_role_and_no_worker_answering_for_it(services, tmp
             wait_for(lambda: answers.has(keys.robot_result(run_id), b"marker"), 10, "the robot identity's marker answer")
             wait_for(lambda: tokens.has(keys.robot("marker"), True), 10, "the robot identity's marker token")
             quiet()
-            listed_by_learner = listed(learner_view.liveliness().get(keys.robots, timeout=2.0))
+            # A liveliness query answered nothing within its 2 s once, under a loaded CI: asked again.
+            robots = {keys.robot("ur5-emu"), keys.robot("marker")}
+            found: list[set[str]] = []
+            wait_for(lambda: found.append(listed(learner_view.liveliness().get(keys.robots, timeout=2.0)))
+                     or robots <= found[-1], 20, "the learner's listing of the robot tokens")
+            listed_by_learner = found[-1]
             services.stop("robot")
     finally:
         bus.close()
