@@ -64,15 +64,15 @@ def run_task(run: Path):
 
 
 def simulate_recording(run: Path, path: Path, noise: float = 0.0, cut: float | None = None,
-                       header: dict | None = None, **states) -> Path:
+                       header: dict | None = None, before: int = 5, **states) -> Path:
     """The run's final policy executed on skillbus's UR profile, written as the script writes
-    its recording: 5 samples before the skill's t = 0, the skill, 0.25 s of settling."""
+    its recording: ``before`` samples before the skill's t = 0, the skill, 0.25 s of settling."""
     task, meta = run_task(run)
     weights = RunFolder(run).read_result()["weights"]
     ex = rollout(task, weights, keep_execution=True).execution
     assert ex is not None and ex.q_target is not None
     dt = task.sim.control_dt
-    before, after = 5, round(0.25 / dt)
+    after = round(0.25 / dt)
     t = np.arange(-before, len(ex.t) + after) * dt
     pad = lambda a, hold=True: np.concatenate([np.repeat(a[:1], before, 0), a,  # noqa: E731
                                                np.repeat(a[-1:] if hold else 0 * a[-1:], after, 0)])
@@ -165,6 +165,26 @@ def test_with_encoder_noise_the_step_is_the_learners_tell_of_the_same_errors(run
         [v.q for v in task.via_points])
     weights = learner.tell(np.zeros((1, task.n_steps)), errors[None])
     assert np.array_equal(RunFolder(out).read_result()["weights"], weights)
+
+
+@pytest.mark.parametrize("cycles", [-4, 1, 4])
+def test_a_start_stamp_off_by_cycles_either_way_is_lined_up(runs, tmp_path, cycles):
+    """The stamp read after the first servoJ was found 1-3 cycles old, and once a cycle new (a loaded CI
+    machine): within START_WINDOW either way the recording is lined up, and the step is the one an exact stamp
+    gives, bit for bit (4 cycles was beyond the former +-3)."""
+    run1, _ = runs
+    task, _ = run_task(run1)
+    assert abs(cycles) < START_WINDOW * task.sim.control_rate
+    steps = []
+    for name, stamp in (("exact", START), ("off", START + cycles * task.sim.control_dt)):
+        rec = simulate_recording(run1, tmp_path / f"{name}.csv", before=16, header={"skill_start": stamp})
+        assert main(["learn", "--from-execution", str(rec), "--out", str(tmp_path / name)]) == 0
+        steps.append(RunFolder(tmp_path / name))
+    exact, off = steps
+    assert np.array_equal(off.read_result()["weights"], exact.read_result()["weights"])
+    assert exact.read_meta()["from_execution"]["start_offset"] == 0.0
+    offset = off.read_meta()["from_execution"]["start_offset"]
+    assert offset == pytest.approx(-cycles * task.sim.control_dt, abs=1e-9)
 
 
 # ---------------------------------------------------------------- refusals

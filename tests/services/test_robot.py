@@ -106,6 +106,7 @@ def test_ilc_on_an_emulated_arm_with_hidden_parameters_reaches_the_tolerance_wit
     first = read_execution(folder.executions_path / executions[0]["recording"])
     assert first.header["run"] == sim_run.name and first.header["policy"] == "final"
     assert first.header["outcome"] == "completed"
+    assert first.skill_time[0] < 0  # the samples before the start stamp are kept (it may be a cycle new)
     assert len(list((tmp_path / "robot-recordings").glob("*.csv"))) == len(everything)
     raw = read_demo_file(folder.executions_path / executions[1]["recording"])  # what `skillbus demos import` reads
     assert raw.fmt == "ur_rtde" and raw.units == "rad"
