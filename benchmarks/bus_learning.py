@@ -185,6 +185,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--verify-first", type=int, default=None,
                         help="results of each worker checked before any is used (default BusConfig's 1)")
     parser.add_argument("--no-backups", action="store_true", help="the bus without backup tasks")
+    parser.add_argument("--worker-slots", type=int, default=None,
+                        help="the bus workers' --slots (default: skillbus worker's, 2)")
     args = parser.parse_args(argv)
     end_on_signals()  # killed, it still stops every service it started (its finally clauses run)
 
@@ -201,7 +203,8 @@ def main(argv: list[str] | None = None) -> int:
     services = Services(Path(logs.name))
     try:  # every process started here is stopped, whatever fails
         endpoint = services.router()
-        services.worker("workers", n=2)  # returns once both worker processes serve
+        slots = () if args.worker_slots is None else ("--slots", str(args.worker_slots))
+        services.worker("workers", n=2, extra=slots)  # returns once both worker processes serve
         pool = PoolEvaluator(2, path)
         ray_pool = RayEvaluator(2, path)
         # A session per BusEvaluator, as `skillbus learn` has: on a session that had a

@@ -98,9 +98,10 @@ class WorkerConfig:
     task_timeout : float
         Seconds to wait for a task file fetched by its digest.
     slots : int
-        Roll-outs a worker process holds at once: 1 does one at a time; 2 keeps the next
-        job waiting in its queue while it rolls out the current one, which hides the
-        round trip to the learner (docs/benchmarks.md, section 3).
+        Roll-outs a worker process announces it runs or holds at once. A learner keeps
+        ``slots + ceil(rtt / rollout)`` of its jobs in flight on it, so with 1 the next job
+        already waits while one runs, which hides the round trip; 2 adds one more queued
+        job, which leaves the batch's end less balanced (docs/benchmarks.md, 13.4).
     ready_file : Path or None
         Written once every worker process serves (skillbus.bus.ready), removed on exit.
     """
@@ -111,7 +112,7 @@ class WorkerConfig:
     task_timeout: float = 5.0
     log_level: str = "INFO"
     rerun_connect: str | None = None
-    slots: int = 2
+    slots: int = 1
     ready_file: Path | None = None
 
     def __post_init__(self) -> None:
@@ -127,7 +128,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("-n", "--processes", type=int, default=os.cpu_count() or 1,
                         help="worker processes to start (default: one per core)")
     parser.add_argument("--credit-interval", type=float, default=0.5, help="seconds between idle credits")
-    parser.add_argument("--slots", type=int, default=2, help="roll-outs held at once per process (default 2: the next one waits while one runs)")
+    parser.add_argument("--slots", type=int, default=WorkerConfig.slots,
+                        help="roll-outs a process announces it runs or holds at once (default 1: a learner still sends "
+                             "the next one while one runs, slots + ceil(rtt / rollout) in flight)")
     parser.add_argument("--rerun-connect", metavar="URL", default=None,
                         help="log each roll-out's time to the run's recording in this Rerun viewer")
     add_ready_file_arg(parser, "every worker process serves (its job subscriber and liveliness token declared; "

@@ -951,8 +951,8 @@ def test_queued_jobs_limit_is_the_workers(session):
         assert f"while more than {MAX_BACKLOG} others wait behind it" in where, where
         assert f"min({DispatchConfig().max_window}, slots + ceil(rtt / rollout))" in where, where
     assert "beyond its credit" not in SECURITY.read_text()
-    assert "(`--slots`, 1 to 16, default 2)" in limits
-    assert WorkerConfig(transport=lone_worker(session).cfg.transport).slots == 2
+    assert "(`--slots`, 1 to 16, default 1)" in limits
+    assert WorkerConfig(transport=lone_worker(session).cfg.transport).slots == 1
     for slots, fine in ((1, True), (16, True), (0, False), (17, False)):
         if fine:
             WorkerConfig(transport=lone_worker(session).cfg.transport, slots=slots)
