@@ -48,7 +48,7 @@ FILE_SECONDS = {
     "learn/test_loop_best.py": 24, "bus/test_access.py": 22, "demos/test_ros2_live.py": 17,
     "bus/test_ready.py": 14, "robot/test_profiles.py": 13, "calib/test_calibrate.py": 28, "test_fpenv.py": 11, "runs/test_export.py": 11,
     "learn/test_ideal_reference.py": 9, "services/test_checker.py": 8, "demos/test_rosbag.py": 9,
-    "learn/test_learners_extra.py": 8, "deploy/test_deploy.py": 7, "services/test_robot.py": 80,
+    "learn/test_learners_extra.py": 8, "deploy/test_deploy.py": 7, "services/test_robot.py": 100,
     "testing/test_ur_emulator.py": 40, "runs/test_execution.py": 45, "task/test_uncertainty.py": 30,
 }
 

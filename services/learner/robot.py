@@ -253,7 +253,8 @@ class RobotEvaluator:
                 return self._execute_once(weights)
             except _Incomplete as exc:
                 if attempt == self.config.recording_retries:
-                    raise RobotStoppedError(f"{exc} (the execution was made {attempt + 1} times). "
+                    made = "once" if attempt == 0 else f"{attempt + 1} times"
+                    raise RobotStoppedError(f"{exc} (the execution was made {made}). "
                                             f"{self._resume_hint()}") from None
                 log.warning("%s; the same policy is executed again (%d of %d)", exc, attempt + 1,
                             self.config.recording_retries)

@@ -222,7 +222,7 @@ def test_a_connection_dropped_mid_stream_ends_the_run_naming_it(sim_run, tmp_pat
 def test_a_stream_sent_late_is_not_learned_from_and_is_sent_again(sim_run, tmp_path):
     """Two servoJ further apart than --max-servoj-gap (here 0.5 ms, under the 8 ms period, so every stream is
     late): each execution completes, is kept, and is answered as not to be learned from, naming the gap; the
-    learner sends it again, and stops once its retries are spent."""
+    learner sends it again (the one retry path a test drives every time), and stops once its retries are spent."""
     out = tmp_path / "on_arm"
     with Services(tmp_path) as s:
         s.router()
