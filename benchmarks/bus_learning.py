@@ -186,7 +186,7 @@ def main(argv: list[str] | None = None) -> int:
                         help="results of each worker checked before any is used (default BusConfig's 1)")
     parser.add_argument("--no-backups", action="store_true", help="the bus without backup tasks")
     parser.add_argument("--worker-slots", type=int, default=None,
-                        help="the bus workers' --slots (default: skillbus worker's, 2)")
+                        help="the bus workers' --slots (default: skillbus worker's)")
     args = parser.parse_args(argv)
     end_on_signals()  # killed, it still stops every service it started (its finally clauses run)
 

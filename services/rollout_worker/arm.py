@@ -152,14 +152,16 @@ class Executed:
     recording : ExecutionRecording or None
         Its contents, read back.
     seconds : dict
-        Wall time of the parts: connect, movej, stream, settle, finish (s), and
-        ``longest_servoj_gap``, the longest time between two servoJ of the stream (s).
+        Wall time of the parts: connect, movej, stream, settle, finish (s).
+    servoj_gap : float
+        The longest time between two servoJ of the skill's stream (s; 0 before two were sent).
     """
 
     error: str
     path: Path | None = None
     recording: ExecutionRecording | None = None
     seconds: dict = field(default_factory=dict)
+    servoj_gap: float = 0.0
 
     @property
     def ok(self) -> bool:
@@ -202,6 +204,7 @@ class URArm:
         seconds: dict[str, float] = {}
         clock = time.perf_counter()
         rtde_file = Path(tempfile.mkstemp(prefix="ur_rtde-", suffix=".csv", dir=cfg.recordings)[1])
+        gap = 0.0  # s, the longest time between two servoJ of the stream
         receive = control = None
         run: dict[str, Any] = {"outcome": "not started", "streamed": 0, "start": None, "recording": False}
         error = ""
@@ -228,13 +231,14 @@ class URArm:
             run["recording"] = True
             time.sleep(cfg.record_lead)
             run["outcome"] = "interrupted during the stream"
-            gap, sent = 0.0, None  # the longest time between two servoJ of the stream
+            sent = None  # when the last servoJ of the stream returned
             for k, q in enumerate(q_cmd):
                 t0 = control.initPeriod()
                 ok = self._call(control.servoJ, q.tolist(), 0.0, 0.0, dt, lookahead, gain)
                 now = time.perf_counter()
-                gap, sent = (gap if sent is None else max(gap, now - sent)), now
-                seconds["longest_servoj_gap"] = gap
+                if sent is not None:
+                    gap = max(gap, now - sent)
+                sent = now
                 if not ok:
                     run["outcome"] = f"servoJ refused at sample {k} (t = {k * dt:.3f} s)"
                     error = self._cause(receive, control, f"servoJ refused at t = {k * dt:.3f} s of the skill")
@@ -295,12 +299,12 @@ class URArm:
                 error = "lost connection: the RTDE recording holds no sample of the skill"
         with contextlib.suppress(OSError):
             os.remove(rtde_file)
-        return Executed(error, path, recording, seconds)
+        return Executed(error, path, recording, seconds, gap)
 
     def late_stream(self, done: Executed, rate: float) -> str:
         """Why a completed execution's stream was too late to learn from ("" when it was not):
         two servoJ further apart than ``max_servoj_gap``."""
-        gap = done.seconds.get("longest_servoj_gap", 0.0)
+        gap = done.servoj_gap
         limit = 2.5 / rate if self.config.max_servoj_gap is None else self.config.max_servoj_gap
         if gap <= limit:
             return ""

@@ -205,10 +205,9 @@ class _Robot(_Worker):
             check_finite(rolled)
         except (ExecutionError, ValueError) as exc:
             return self._error(job, f"the execution cannot be costed: {exc}", recording)
-        log.info("job %s/%d/%d/%d executed: via-point error %.3g rad, start offset %+.0f ms, %s", job.run_id,
-                 job.batch, job.index, job.attempt, rolled.cost.max_via_point_error, 1e3 * offset,
-                 ", ".join(f"{k} {v:.2f} s" if k != "longest_servoj_gap" else f"servoJ gaps up to {1e3 * v:.1f} ms"
-                           for k, v in done.seconds.items()))
+        log.info("job %s/%d/%d/%d executed: via-point error %.3g rad, start offset %+.0f ms, servoJ gaps up to "
+                 "%.1f ms, %s", job.run_id, job.batch, job.index, job.attempt, rolled.cost.max_via_point_error,
+                 1e3 * offset, 1e3 * done.servoj_gap, ", ".join(f"{k} {v:.2f} s" for k, v in done.seconds.items()))
         message = to_message(rolled, job.run_id, job.batch, job.index, job.attempt, self.worker_id)
         return dataclasses.replace(message, recording=recording)
 

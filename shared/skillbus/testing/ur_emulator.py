@@ -267,10 +267,10 @@ class EmulatorConfig:
     lockstep : bool
         A servoJ stream advances one cycle per servoJ period received (see the module).
     lockstep_timeout : float
-        Seconds a lockstep stream waits for its next command before it advances anyway:
-        longer than a test machine's stalls of its client (a starved 2-core CI host
-        stalled one by more than the former 0.25 s, and the arm then executed a
-        different motion than the commands in their order).
+        Seconds a lockstep stream waits for its next command before it advances anyway,
+        as a real controller would, with the last target. It is longer than a loaded test
+        machine stalls a client: with 0.25 s, a 1.2 s stall of the robot worker's stream
+        took its via-point error from 1.11 to 5.45 mrad (measured).
     settle_time : float
         Seconds the joint loop holds a finished motion's last target before the arm is
         taken at rest there.
